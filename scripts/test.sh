@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Install everything the tests need into .venv, lint, then run the whole test suite.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/setup.sh "dev,sb3,fast,plot"
+ruff check src tests benchmarks
+ruff format --check src tests benchmarks
+python -m pytest -q "$@"

@@ -1,0 +1,38 @@
+"""topo_nav_env: team navigation worlds on topological maps as PettingZoo environments.
+
+Importing the package registers the worlds with PettingZoo::
+
+    pettingzoo.make("parallel", "topo_nav/grid-v0", size=3)
+    pettingzoo.make("aec", "topo_nav/maze-v0")
+
+Each world module (`grid_v0`, `maze_v0`, `topo_v0`) has `env()` (AEC), `parallel_env()` and
+`raw_env`; `env.unwrapped.model` is the exact team Markov game (`topo_nav_env.model`), solved by
+`topo_nav_env.solve` and stepped in batches by `topo_nav_env.vector.VectorTeamEnv`.
+"""
+
+from pettingzoo import register
+
+from topo_nav_env import grid_v0, maze_v0, solve, topo_v0, vector
+from topo_nav_env.core import TeamNavEnv, World
+from topo_nav_env.maps import TopologicalMap
+from topo_nav_env.model import TabularModel, build_team_model
+
+WORLDS = {"grid-v0": grid_v0, "maze-v0": maze_v0, "topo-v0": topo_v0}
+for _name, _module in WORLDS.items():
+    register("parallel", f"topo_nav/{_name}", entry_point=_module.parallel_env)
+    register("aec", f"topo_nav/{_name}", entry_point=_module.env)
+
+__all__ = [
+    "WORLDS",
+    "TabularModel",
+    "TeamNavEnv",
+    "TopologicalMap",
+    "World",
+    "build_team_model",
+    "grid_v0",
+    "maze_v0",
+    "solve",
+    "topo_v0",
+    "vector",
+]
+__version__ = "0.1.0"

@@ -1,0 +1,356 @@
+"""`TeamNavEnv`: the one PettingZoo `ParallelEnv` every topo_nav world shares.
+
+A world subclass implements one hook, `_build_world()`, returning a `World` (a map, one motion
+model for the robots, start poses and goal nodes); the base validates it, builds (and caches) the
+exact `TabularModel`, and steps from the model's tables. One uniform draw per step from
+``np_random`` picks the joint outcome of the (state, joint action) row, the same rule the batch
+stepper and the compiled learners use, so every stepper gives the same trajectory for one seed.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+
+from topo_nav_env.maps import TopologicalMap
+from topo_nav_env.model import TabularModel, build_team_model
+from topo_nav_env.motion import MotionModel
+from topo_nav_env.render import ansi_frame, rgb_frame
+
+_INT_TYPES = frozenset(
+    {int, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64}
+)
+_UNIFORM_BLOCK = 1024
+_MODEL_CACHE: dict[tuple, TabularModel] = {}
+_MODEL_CACHE_SIZE = 8
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    """What a world module provides: the map, the robots' motion, starts and goals.
+
+    `start_poses` are per-robot pose indices of `motion`; `goal_nodes` are map nodes. `key`
+    identifies the world's construction arguments, so identical worlds share one exact model.
+    """
+
+    map: TopologicalMap
+    motion: MotionModel
+    start_poses: tuple[int, ...]
+    goal_nodes: tuple[int, ...]
+    key: tuple
+
+
+def validate_world(world: World) -> None:
+    """Raise ValueError naming the robot and cell when starts or goals make no valid game."""
+    starts, goals, num = world.start_poses, world.goal_nodes, world.motion.num_poses
+    if len(starts) != len(goals):
+        raise ValueError(f"{len(starts)} starts for {len(goals)} goals: give one of each per robot")
+    if len(starts) < 2:
+        raise ValueError(f"a team needs at least 2 robots, got {len(starts)}")
+    names = world.map.names
+    start_nodes = []
+    for robot, (pose, goal) in enumerate(zip(starts, goals, strict=True)):
+        if not 0 <= pose < num:
+            raise ValueError(f"start pose {pose} of robot_{robot} is outside 0..{num - 1}")
+        if not 0 <= goal < world.map.num_nodes:
+            raise ValueError(f"goal node {goal} of robot_{robot} is outside the map")
+        node = int(world.motion.pose_node[pose])
+        if world.map.distances_from(node)[goal] is None:
+            raise ValueError(
+                f"goal {names[goal]!r} of robot_{robot} is unreachable from its start {names[node]!r}"
+            )
+        start_nodes.append(node)
+    for robots, what in ((start_nodes, "start"), (list(goals), "goal")):
+        for i, node in enumerate(robots):
+            if node in robots[:i]:
+                other = robots.index(node)
+                raise ValueError(
+                    f"robot_{other} and robot_{i} share the {what} {names[node]!r}"
+                )
+    if start_nodes == list(goals):
+        raise ValueError("every robot starts at its goal: the episode would be over at reset")
+
+
+def _cached_model(world: World, rewards: tuple[float, float], swap: bool, gamma: float):
+    key = (world.key, rewards, swap, gamma)
+    model = _MODEL_CACHE.get(key)
+    if model is None:
+        model = build_team_model(
+            [world.motion] * len(world.start_poses),
+            world.start_poses,
+            world.goal_nodes,
+            goal_reward=rewards[0],
+            collision_reward=rewards[1],
+            swap_collision=swap,
+            gamma=gamma,
+        )
+        if len(_MODEL_CACHE) >= _MODEL_CACHE_SIZE:
+            _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
+        _MODEL_CACHE[key] = model
+    return model
+
+
+def _reward_codes(model: TabularModel) -> tuple[np.ndarray, list[float]]:
+    """Each transition's (collision, goal) pair as a 2-bit code, and the reward of each code."""
+    goal = model.terminal[model.next_states] & ~model.terminal[:, None, None]
+    codes = model.next_collisions.astype(np.int64) | (goal.astype(np.int64) << 1)
+    rewards = [0.0] * 4
+    for code in range(4):
+        seen = model.next_rewards[(codes == code) & (model.next_probs > 0)]
+        if seen.size and not np.all(seen == seen[0]):
+            raise ValueError("transition rewards must depend on the collision and goal flags only")
+        if seen.size:
+            rewards[code] = float(seen[0])
+    return codes, rewards
+
+
+def _check_positive_int(name: str, value: Any) -> int:
+    if type(value) not in _INT_TYPES or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+class TeamNavEnv(ParallelEnv):
+    """N robots on a topological map, common reward, full observability of the joint pose.
+
+    Subclasses implement `_build_world`. Keyword arguments common to every world:
+
+    - ``max_cycles`` (200): steps before truncation;
+    - ``goal_reward`` (20) on the step every robot reaches its goal (all terminate);
+    - ``collision_reward`` (-10) on a step two robots end on one node (the episode goes on);
+    - ``swap_collision`` (False): also count two robots crossing one edge in opposite directions;
+    - ``gamma`` (0.95): the model's discount (for planning and learners);
+    - ``render_mode``: None, "human" (prints text), "ansi" or "rgb_array".
+    """
+
+    metadata = {
+        "name": "topo_nav_base",
+        "render_modes": ["human", "ansi", "rgb_array"],
+        "render_fps": 4,
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        *,
+        max_cycles: int = 200,
+        goal_reward: float = 20.0,
+        collision_reward: float = -10.0,
+        swap_collision: bool = False,
+        gamma: float = 0.95,
+        render_mode: str | None = None,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        self.max_cycles = _check_positive_int("max_cycles", max_cycles)
+        self.render_mode = render_mode
+        self.world = self._build_world()
+        validate_world(self.world)
+        rewards = (float(goal_reward), float(collision_reward))
+        self.model = _cached_model(self.world, rewards, bool(swap_collision), float(gamma))
+
+        n = len(self.world.start_poses)
+        self.possible_agents = [f"robot_{k}" for k in range(n)]
+        self.agents: list[str] = []
+        pose_counts = np.asarray(self.model.pose_counts, dtype=np.int64)
+        self._observation_space = gymnasium.spaces.MultiDiscrete(pose_counts)
+        self._action_space = gymnasium.spaces.Discrete(self.world.motion.num_actions)
+        self.state_space = gymnasium.spaces.Box(0, pose_counts - 1, shape=(n,), dtype=np.int64)
+
+        strides = np.cumprod((1,) + self.model.action_counts[::-1])[-2::-1]
+        num_actions = self.model.num_joint_actions
+        self._action_tables = [
+            (agent, {a: int(a * stride) for a in range(self._action_space.n)})
+            for agent, stride in zip(self.possible_agents, strides, strict=True)
+        ]
+        self._num_joint_actions = num_actions
+        self._terminal = self.model.terminal.tolist()
+        self._reward_codes, self._code_rewards = _reward_codes(self.model)
+        self._rows: list[list | None] = [None] * (self.model.num_states * num_actions)
+        self._obs_cache: list[np.ndarray | None] = [None] * self.model.num_states
+        self._initial_cdf = np.cumsum(self.model.initial).tolist()
+        self._initial_cdf[-1] = 1.0
+        self.np_random, self._np_random_seed = seeding.np_random(None)
+        self._uniforms: list[float] = []
+        self._next_uniform = 0
+        self._state = self.model.start_state
+        self._cycles = 0
+        self.last_collision = False
+
+    def _build_world(self) -> World:
+        """The hook each world implements: its map, motion, starts and goals."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ spaces
+    def observation_space(self, agent: str) -> gymnasium.spaces.MultiDiscrete:
+        self._check_agent(agent)
+        return self._observation_space
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Discrete:
+        self._check_agent(agent)
+        return self._action_space
+
+    def _check_agent(self, agent: str) -> None:
+        if agent not in self.possible_agents:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
+
+    # ------------------------------------------------------------------ dynamics
+    def _uniform(self) -> float:
+        i = self._next_uniform
+        if i == len(self._uniforms):
+            self._uniforms = self.np_random.random(_UNIFORM_BLOCK).tolist()
+            i = 0
+        self._next_uniform = i + 1
+        return self._uniforms[i]
+
+    def _observation(self, state: int) -> np.ndarray:
+        obs = self._obs_cache[state]
+        if obs is None:
+            obs = np.asarray(self.model.decode(state), dtype=np.int64)
+            obs.flags.writeable = False
+            self._obs_cache[state] = obs
+        return obs
+
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+        if seed is not None:
+            self.np_random, self._np_random_seed = seeding.np_random(seed)
+            self._uniforms, self._next_uniform = [], 0
+        state = bisect.bisect_right(self._initial_cdf, self._uniform())
+        if options and "state" in options:
+            state = self._state_option(options["state"])
+        self._state, self._cycles = state, 0
+        self.last_collision = False
+        self.agents = self.possible_agents[:]
+        obs = self._observation(state)
+        return dict.fromkeys(self.agents, obs), {agent: {} for agent in self.agents}
+
+    def _state_option(self, value) -> int:
+        """``options["state"]``: a joint state index or a sequence of per-robot poses."""
+        if isinstance(value, Sequence | np.ndarray):
+            state = self.model.encode(np.asarray(value))
+        elif type(value) in _INT_TYPES and 0 <= value < self.model.num_states:
+            state = int(value)
+        else:
+            raise ValueError(f"options['state'] {value!r} is not a joint state or pose sequence")
+        if self._terminal[state]:
+            raise ValueError(f"options['state'] {value!r} is terminal")
+        return state
+
+    def _row(self, key: int) -> list:
+        """The (state, joint action) row as one flat list without its probability-0 padding:
+        k cumulative probabilities, then k outcome codes ``next_state * 4 + reward_code``."""
+        s, a = divmod(key, self._num_joint_actions)
+        model = self.model
+        keep = model.next_probs[s, a] > 0
+        cdf = model.next_cdf[s, a][keep]
+        cdf[-1] = 1.0
+        codes = model.next_states[s, a][keep] * 4 + self._reward_codes[s, a][keep]
+        row = cdf.tolist() + codes.tolist()
+        self._rows[key] = row
+        return row
+
+    def _joint_action(self, actions: dict) -> int:
+        joint = 0
+        try:
+            for agent, table in self._action_tables:
+                a = actions[agent]
+                joint += table[a]
+                if type(a) not in _INT_TYPES:
+                    raise KeyError(agent)
+        except (KeyError, TypeError):
+            self._raise_for_actions(actions)
+        if len(actions) != len(self._action_tables):
+            self._raise_for_actions(actions)
+        return joint
+
+    def _raise_for_actions(self, actions: Any) -> None:
+        if not isinstance(actions, dict):
+            raise TypeError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
+        for agent in actions:
+            if agent not in self.possible_agents:
+                raise ValueError(f"unknown agent {agent!r} in actions; agents: {self.agents}")
+        for agent in self.agents:
+            if agent not in actions:
+                raise ValueError(f"no action for {agent}: every live agent must act")
+            a = actions[agent]
+            if type(a) not in _INT_TYPES:
+                raise TypeError(f"action of {agent} must be an integer, got {a!r}")
+            raise ValueError(
+                f"action {a!r} of {agent} is outside Discrete({self._action_space.n})"
+            )
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
+        agents = self.agents
+        if not agents:
+            raise ValueError("step() called after every agent is done; call reset() first")
+        key = self._state * self._num_joint_actions + self._joint_action(actions)
+        row = self._rows[key] or self._row(key)
+        i = self._next_uniform
+        if i == len(self._uniforms):
+            self._uniforms, i = self.np_random.random(_UNIFORM_BLOCK).tolist(), 0
+        self._next_uniform = i + 1
+        width = len(row) >> 1
+        code = row[width + bisect.bisect_right(row, self._uniforms[i], 0, width)]
+        state = self._state = code >> 2
+        reward, collision = self._code_rewards[code & 3], code & 1 == 1
+        self.last_collision = collision
+        self._cycles += 1
+        terminated = self._terminal[state]
+        truncated = not terminated and self._cycles >= self.max_cycles
+        obs = self._observation(state)
+        result = (
+            dict.fromkeys(agents, obs),
+            dict.fromkeys(agents, reward),
+            dict.fromkeys(agents, terminated),
+            dict.fromkeys(agents, truncated),
+            {agent: {"collision": collision} for agent in agents},
+        )
+        if terminated or truncated:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return result
+
+    # ------------------------------------------------------------------ state and rendering
+    def state(self) -> np.ndarray:
+        return self._observation(self._state).copy()
+
+    @property
+    def joint_state(self) -> int:
+        """The current joint state index in the model."""
+        return self._state
+
+    def _frame_args(self) -> tuple:
+        poses = self.model.decode(self._state)
+        motion = self.world.motion
+        nodes = [int(motion.pose_node[p]) for p in poses]
+        headings = [p % 4 for p in poses] if motion.poses_per_node == 4 else None
+        return self.world.map, nodes, self.world.goal_nodes, headings
+
+    def render(self) -> str | np.ndarray | None:
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called with no render_mode set at construction")
+            return None
+        if self.render_mode == "rgb_array":
+            return rgb_frame(*self._frame_args())
+        text = ansi_frame(*self._frame_args())
+        if self.render_mode == "ansi":
+            return text
+        print(text)
+        return None
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,239 @@
+"""The exact team Markov game: joint transition, reward and termination arrays.
+
+`TabularModel` holds a finite team game as padded sparse arrays, one row per (joint state, joint
+action) and ``O`` outcome columns:
+
+- ``next_states[s, a, o]`` successor index, ``next_probs[s, a, o]`` its probability (rows sum to 1;
+  padding has probability 0), ``next_cdf`` their running sum (last column exactly 1), used to sample
+  an outcome from one uniform draw ``u`` as ``o = #{cdf <= u}`` (the same rule in every stepper);
+- ``next_rewards[s, a, o]`` and ``next_collisions[s, a, o]`` for that transition, ``rewards[s, a]``
+  the expected reward;
+- ``terminal[s]`` (absorbing, reward 0), ``initial[s]`` the start distribution, ``gamma``.
+
+Joint state index is the ravel of per-robot pose indices with robot 0 most significant; joint
+actions likewise. `build_team_model` makes the game from per-robot `MotionModel`s through their
+Kronecker structure (robots move independently; only the reward couples them) and keeps the
+factors, so `expected_next` contracts one robot at a time instead of touching every joint outcome.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from itertools import combinations
+
+import numpy as np
+
+from topo_nav_env.motion import MotionModel
+
+
+@dataclass(frozen=True, eq=False)
+class TabularModel:
+    """A finite team Markov game in padded sparse form (see the module docstring)."""
+
+    pose_counts: tuple[int, ...]
+    action_counts: tuple[int, ...]
+    next_states: np.ndarray
+    next_probs: np.ndarray
+    next_rewards: np.ndarray
+    next_collisions: np.ndarray
+    terminal: np.ndarray
+    initial: np.ndarray
+    gamma: float = 0.95
+    motions: tuple[MotionModel, ...] | None = None
+    goal_nodes: tuple[int, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
+        expected = (self.num_states, self.num_joint_actions)
+        if self.next_states.shape[:2] != expected:
+            raise ValueError(f"next_states has shape {self.next_states.shape}, expected {expected}")
+        sums = self.next_probs.sum(axis=-1)
+        if not np.allclose(sums, 1.0, atol=1e-9):
+            s, a = np.argwhere(~np.isclose(sums, 1.0, atol=1e-9))[0]
+            raise ValueError(f"transition row (state {s}, joint action {a}) sums to {sums[s, a]}")
+
+    # ------------------------------------------------------------------ sizes and indexing
+    @property
+    def num_robots(self) -> int:
+        return len(self.pose_counts)
+
+    @property
+    def num_states(self) -> int:
+        return int(np.prod(self.pose_counts))
+
+    @property
+    def num_joint_actions(self) -> int:
+        return int(np.prod(self.action_counts))
+
+    @property
+    def num_outcomes(self) -> int:
+        return self.next_states.shape[2]
+
+    def encode(self, poses) -> int | np.ndarray:
+        """Joint state index of per-robot poses (last axis = robots)."""
+        return _ravel(poses, self.pose_counts, "pose")
+
+    def decode(self, index) -> tuple[int, ...] | np.ndarray:
+        """Per-robot poses of a joint state index (an array of indices gives rows of poses)."""
+        return _unravel(index, self.pose_counts, self.num_states, "joint state")
+
+    def encode_actions(self, actions) -> int | np.ndarray:
+        """Joint action index of per-robot actions (last axis = robots)."""
+        return _ravel(actions, self.action_counts, "action")
+
+    def decode_actions(self, index) -> tuple[int, ...] | np.ndarray:
+        """Per-robot actions of a joint action index."""
+        return _unravel(index, self.action_counts, self.num_joint_actions, "joint action")
+
+    # ------------------------------------------------------------------ derived arrays
+    @cached_property
+    def rewards(self) -> np.ndarray:
+        """Expected reward ``R(s, a)``."""
+        return (self.next_probs * self.next_rewards).sum(axis=-1)
+
+    @cached_property
+    def next_cdf(self) -> np.ndarray:
+        cdf = np.cumsum(self.next_probs, axis=-1)
+        cdf[cdf >= 1.0 - 1e-12] = 1.0
+        return cdf
+
+    @cached_property
+    def start_state(self) -> int:
+        """The most likely initial state (the only one for the built-in worlds)."""
+        return int(np.argmax(self.initial))
+
+    def expected_next(self, values: np.ndarray) -> np.ndarray:
+        """``E[values(s') | s, a]`` for every (s, a), shape (num_states, num_joint_actions)."""
+        values = np.asarray(values, dtype=float)
+        if self.motions is None:
+            return (self.next_probs * values[self.next_states]).sum(axis=-1)
+        out = np.einsum(*self._einsum_operands(values), optimize=self._einsum_path)
+        out = out.reshape(self.num_states, self.num_joint_actions)
+        out[self.terminal] = values[self.terminal, None]
+        return out
+
+    def _einsum_operands(self, values: np.ndarray) -> list:
+        n = self.num_robots
+        letters = "abcdefghijklmnopqrstuvwxyz"
+        if 3 * n > len(letters):
+            raise ValueError(f"factored expectation supports at most 8 robots, got {n}")
+        pose, act, nxt = letters[:n], letters[n : 2 * n], letters[2 * n : 3 * n]
+        operands: list = []
+        for k, matrix in enumerate(self._factor_matrices):
+            operands += [matrix, [letters.index(c) for c in (pose[k], act[k], nxt[k])]]
+        operands += [values.reshape(self.pose_counts), [letters.index(c) for c in nxt]]
+        operands.append([letters.index(c) for c in pose + act])
+        return operands
+
+    @cached_property
+    def _factor_matrices(self) -> list[np.ndarray]:
+        return [m.matrix() for m in self.motions]
+
+    @cached_property
+    def _einsum_path(self):
+        dummy = np.zeros(self.num_states)
+        return np.einsum_path(*self._einsum_operands(dummy), optimize="greedy")[0]
+
+
+def _ravel(values, counts: tuple[int, ...], what: str):
+    arr = np.asarray(values)
+    if arr.shape[-1:] != (len(counts),):
+        raise ValueError(f"expected one {what} per robot ({len(counts)}), got shape {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.integer):
+        raise TypeError(f"{what} indices must be integers, got {values!r}")
+    bad = (arr < 0) | (arr >= np.asarray(counts))
+    if bad.any():
+        robot = int(np.argwhere(bad)[0][-1])
+        raise ValueError(
+            f"{what} {arr[..., robot].ravel()[0]} of robot {robot} is outside 0..{counts[robot] - 1}"
+        )
+    index = np.ravel_multi_index(tuple(np.moveaxis(arr, -1, 0)), counts)
+    return int(index) if arr.ndim == 1 else index
+
+
+def _unravel(index, counts: tuple[int, ...], total: int, what: str):
+    arr = np.asarray(index)
+    if not np.issubdtype(arr.dtype, np.integer):
+        raise TypeError(f"{what} index must be an integer, got {index!r}")
+    if ((arr < 0) | (arr >= total)).any():
+        raise ValueError(f"{what} index {index!r} is outside 0..{total - 1}")
+    out = np.stack(np.unravel_index(arr, counts), axis=-1)
+    return tuple(int(x) for x in out) if arr.ndim == 0 else out
+
+
+def build_team_model(
+    motions: Sequence[MotionModel],
+    start_poses: Sequence[int],
+    goal_nodes: Sequence[int],
+    goal_reward: float = 20.0,
+    collision_reward: float = -10.0,
+    swap_collision: bool = False,
+    gamma: float = 0.95,
+) -> TabularModel:
+    """The team game of robots moving independently by their `motions`.
+
+    Reward on a transition: `goal_reward` when every robot ends at its goal node (the state is
+    terminal), plus `collision_reward` when two robots end on one node or, with `swap_collision`,
+    cross along one edge in opposite directions.
+    """
+    motions = tuple(motions)
+    if len(motions) < 2:
+        raise ValueError(f"a team game needs at least 2 robots, got {len(motions)}")
+    pose_counts = tuple(m.num_poses for m in motions)
+    action_counts = tuple(m.num_actions for m in motions)
+    next_states = np.zeros((1, 1, 1), dtype=np.int64)
+    next_probs = np.ones((1, 1, 1))
+    for m in motions:
+        next_states = (
+            next_states[:, None, :, None, :, None] * m.num_poses
+            + m.next_pose[None, :, None, :, None, :]
+        )
+        next_probs = next_probs[:, None, :, None, :, None] * m.prob[None, :, None, :, None, :]
+        shape = tuple(next_states.shape[2 * i] * next_states.shape[2 * i + 1] for i in range(3))
+        next_states, next_probs = next_states.reshape(shape), next_probs.reshape(shape)
+
+    num_states = next_states.shape[0]
+    poses = np.stack(np.unravel_index(np.arange(num_states), pose_counts), axis=-1)
+    nodes = np.stack([m.pose_node[poses[:, k]] for k, m in enumerate(motions)], axis=-1)
+    at_goal = (nodes == np.asarray(goal_nodes)).all(axis=1)
+    shared = np.zeros(num_states, dtype=bool)
+    for i, j in combinations(range(len(motions)), 2):
+        shared |= nodes[:, i] == nodes[:, j]
+
+    collisions = shared[next_states]
+    if swap_collision:
+        here, there = nodes[:, None, None, :], nodes[next_states]
+        for i, j in combinations(range(len(motions)), 2):
+            collisions |= (
+                (here[..., i] == there[..., j])
+                & (here[..., j] == there[..., i])
+                & (here[..., i] != there[..., i])
+            )
+    rewards = np.where(at_goal[next_states], float(goal_reward), 0.0)
+    rewards += np.where(collisions, float(collision_reward), 0.0)
+
+    # terminal states are absorbing with reward 0
+    next_states[at_goal] = np.flatnonzero(at_goal)[:, None, None]
+    next_probs[at_goal] = 0.0
+    next_probs[at_goal, :, 0] = 1.0
+    rewards[at_goal] = 0.0
+    collisions[at_goal] = False
+
+    initial = np.zeros(num_states)
+    initial[np.ravel_multi_index(tuple(start_poses), pose_counts)] = 1.0
+    return TabularModel(
+        pose_counts=pose_counts,
+        action_counts=action_counts,
+        next_states=next_states,
+        next_probs=next_probs,
+        next_rewards=rewards,
+        next_collisions=collisions,
+        terminal=at_goal,
+        initial=initial,
+        gamma=gamma,
+        motions=motions,
+        goal_nodes=tuple(int(g) for g in goal_nodes),
+    )

@@ -1,0 +1,121 @@
+"""# Topological map
+
+N robots on any topological map: an ASCII grid map, an adjacency dict, a networkx graph or a
+`TopologicalMap`. With no arguments, a ring of eight places (like the paper's Fig. 1) where two
+robots must swap ends: both can go clockwise or both anticlockwise, and a team that mixes the two
+meets head-on.
+
+```
+  0 - 1 - 2            robot_0: 0 -> 4
+  |       |            robot_1: 4 -> 0
+  7       3
+  |       |
+  6 - 5 - 4
+```
+
+| | |
+|---|---|
+| Import | `from topo_nav_env import topo_v0` / `pettingzoo.make("parallel", "topo_nav/topo-v0")` |
+| Agents | `robot_0` ... `robot_{N-1}`, one per start |
+| Actions | graph motion: `Discrete(max_degree + 1)`, "go to my k-th neighbour" then "stay"; compass motion (ASCII maps): N, S, E, W; oriented: turn_left, turn_right, forward |
+| Observations | `MultiDiscrete([poses] * N)`: every robot's pose |
+
+## Arguments
+- `world_map`: the map (default: the ring above). Graph nodes are ordered by name; grid nodes in
+  row-major order of the free cells.
+- `starts`, `goals`: one node name per robot (`(row, col)` on ASCII maps). For an ASCII map with
+  letters (A/a for robot 0, B/b for robot 1, ...) they may be omitted.
+- `motion`: "graph", "compass" or "oriented" (default: compass for ASCII maps, graph otherwise);
+  `success_prob` (0.9) for graph and compass moves; `start_headings` for oriented motion.
+- the common arguments of `topo_nav_env.core.TeamNavEnv` (`max_cycles`, rewards, `render_mode`, ...).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Mapping, Sequence
+
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from topo_nav_env.core import TeamNavEnv, World
+from topo_nav_env.maps import TopologicalMap
+from topo_nav_env.maze_v0 import lettered_goals, start_poses
+from topo_nav_env.motion import MOTIONS
+
+RING = {k: [(k + 1) % 8] for k in range(8)}
+RING_STARTS, RING_GOALS = (0, 4), (4, 0)
+
+
+def as_map(world_map) -> TopologicalMap:
+    """A `TopologicalMap` from ASCII text, an adjacency mapping or a networkx graph."""
+    if isinstance(world_map, TopologicalMap):
+        return world_map
+    if isinstance(world_map, str):
+        return TopologicalMap.from_ascii(world_map)
+    if isinstance(world_map, Mapping):
+        return TopologicalMap.from_adjacency(world_map)
+    if hasattr(world_map, "neighbors") and hasattr(world_map, "nodes"):
+        return TopologicalMap.from_networkx(world_map)
+    raise TypeError(
+        "world_map must be ASCII text, an adjacency dict, a networkx graph or a TopologicalMap, "
+        f"got {type(world_map).__name__}"
+    )
+
+
+class raw_env(TeamNavEnv):
+    metadata = {**TeamNavEnv.metadata, "name": "topo_v0"}
+
+    def __init__(
+        self,
+        world_map: str | Mapping | TopologicalMap | None = None,
+        starts: Sequence[Hashable] | None = None,
+        goals: Sequence[Hashable] | None = None,
+        motion: str | None = None,
+        success_prob: float = 0.9,
+        start_headings: Sequence[str] | None = None,
+        **kwargs,
+    ) -> None:
+        if world_map is None:
+            world_map = RING
+            starts = RING_STARTS if starts is None else starts
+            goals = RING_GOALS if goals is None else goals
+        self.topology = as_map(world_map)
+        if motion is None:
+            motion = "graph" if self.topology.cells is None else "compass"
+        if motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {sorted(MOTIONS)}, got {motion!r}")
+        self.motion_kind = motion
+        self.success_prob = success_prob
+        self.starts, self.goals, self.start_headings = starts, goals, start_headings
+        super().__init__(**kwargs)
+
+    def _build_world(self) -> World:
+        topology = self.topology
+        if (self.starts is None) != (self.goals is None):
+            raise ValueError("give both starts and goals, or neither (to use the map's letters)")
+        if self.starts is None:
+            goals = lettered_goals(topology)
+            start_nodes = tuple(topology.starts[r] for r in range(len(goals)))
+        else:
+            start_nodes = tuple(topology.resolve(s) for s in self.starts)
+            goals = tuple(topology.resolve(g) for g in self.goals)
+        if self.motion_kind == "oriented":
+            headings = self.start_headings or ("N",) * len(start_nodes)
+            motion = MOTIONS["oriented"](topology)
+            lettered = TopologicalMap(
+                topology.edges, topology.names, topology.cells, topology.shape,
+                dict(enumerate(start_nodes)), dict(enumerate(goals)),
+            )
+            poses = start_poses(lettered, headings)
+        else:
+            motion = MOTIONS[self.motion_kind](topology, self.success_prob)
+            poses = start_nodes
+        key = ("topo", topology.key(), self.motion_kind, self.success_prob, poses, goals)
+        return World(topology, motion, poses, goals, key)
+
+
+def parallel_env(**kwargs) -> raw_env:
+    return raw_env(**kwargs)
+
+
+def env(**kwargs):
+    return parallel_to_aec(raw_env(**kwargs))
