@@ -1,0 +1,1 @@
+"""cql_agents: coordinated Q-learning and baselines for PettingZoo environments."""
