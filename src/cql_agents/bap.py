@@ -1,0 +1,68 @@
+"""Biased adaptive play (Young 1993; Wang & Sandholm 2003) on an epsilon-optimal virtual game.
+
+Pure functions of one robot's view: its Q row over joint actions, its history of joint actions
+played in the state, and uniform draws from its own stream. Joint actions are integers; for robot
+k, ``own[a]`` is its component of joint action ``a`` and ``rest[a]`` the joint action with that
+component zeroed, so ``rest[a] + b * stride`` is "a with robot k playing b".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+
+def sample_without_replacement(length: int, k: int, uniform: Callable[[], float]) -> list[int]:
+    """`k` distinct positions of ``range(length)`` by a partial Fisher-Yates shuffle."""
+    positions = list(range(length))
+    for i in range(k):
+        j = i + int(uniform() * (length - i))
+        positions[i], positions[j] = positions[j], positions[i]
+    return positions[:k]
+
+
+def best_response(
+    row: Sequence[float],
+    threshold: float,
+    sample: Sequence[int],
+    rest: Sequence[int],
+    stride: int,
+    allowed: Sequence[int],
+    uniform: Callable[[], float],
+) -> int:
+    """Own action maximising the virtual payoff against the sample's other components.
+
+    ``EP(b) = #{a in sample : row[rest[a] + b * stride] >= threshold}``; ties broken uniformly.
+    """
+    others = [rest[a] for a in sample]
+    scores = [sum(row[r + b * stride] >= threshold for r in others) for b in allowed]
+    top = max(scores)
+    best = [b for b, score in zip(allowed, scores, strict=True) if score == top]
+    return best[0] if len(best) == 1 else best[int(uniform() * len(best))]
+
+
+def biased_play(
+    row: Sequence[float],
+    epsilon: float,
+    history: Sequence[int],
+    k: int,
+    own: Sequence[int],
+    rest: Sequence[int],
+    stride: int,
+    allowed: Sequence[int],
+    uniform: Callable[[], float],
+) -> int:
+    """One BAP decision of robot k in a state (see docs/algorithm.md, steps 1-5)."""
+    threshold = max(row) - epsilon
+    positions = sample_without_replacement(len(history), k, uniform)
+    sample = [history[p] for p in positions]
+    # (ii) some sampled joint action is epsilon-optimal; take the most recent one
+    recent, recent_position = -1, -1
+    for p, a in zip(positions, sample, strict=True):
+        if row[a] >= threshold and p > recent_position:
+            recent, recent_position = a, p
+    if recent >= 0:
+        # (i) every sample agrees on the others' part b, and (b_k, b) is optimal for some b_k
+        others = rest[sample[0]]
+        if all(rest[a] == others for a in sample) and own[recent] in allowed:
+            return own[recent]
+    return best_response(row, threshold, sample, rest, stride, allowed, uniform)

@@ -1,0 +1,295 @@
+"""Per-robot tabular learners: coordinated Q-learning and the baselines.
+
+Each learner is one robot: its own Q table, visit counters, histories and `UniformStream`; it is
+told only what the paper allows (the state key, the joint action played and its own reward).
+`act` returns its own action; `observe` learns from one transition. Tables are Python lists
+(rows are short, so list operations beat numpy calls here; the compiled backend uses arrays).
+
+| learner | table | update | greedy play |
+|---|---|---|---|
+| `CoordinatedQLearner` | joint | Q-learning (eq. 5) | biased adaptive play on the eps-optimal virtual game |
+| `JointActionQLearner` | joint | Q-learning | own part of an arg-max joint action (random ties) |
+| `CentralQLearner` | joint | Q-learning | the arg-max joint action, chosen by one controller |
+| `IndependentQLearner` | own | Q-learning on own action | arg-max own action |
+| `DistributedQLearner` | own | optimistic max (Lauer & Riedmiller 2000) | policy kept until Q improves |
+| `HystereticQLearner` | own | two rates, `alpha` up and `beta` down (Matignon et al. 2007) | arg-max own action |
+
+Exploration is shared: with probability ``p_explore(n(s))`` the robot samples its own action from a
+Boltzmann distribution at temperature ``tau(n(s))`` over its own action values (for joint tables,
+``q_k(s, b) = max over the others' actions of Q(s, b, .)``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from operator import itemgetter
+
+import numpy as np
+
+from cql_agents.bap import biased_play
+from cql_agents.schedules import Epsilon, PowerDecay, StepSize
+from cql_agents.streams import UniformStream
+
+
+class TabularLearner:
+    """Base learner: tables, counters, GLIE Boltzmann exploration and the Q-learning update.
+
+    Subclasses choose the table's columns (`joint_table`) and implement `_exploit`.
+    """
+
+    joint_table = True
+
+    def __init__(
+        self,
+        robot: int,
+        action_counts: tuple[int, ...],
+        num_states: int,
+        rng: np.random.Generator,
+        gamma: float,
+        q_init: float,
+        step_size: StepSize,
+        explore: PowerDecay,
+        temperature: PowerDecay,
+    ) -> None:
+        self.robot = robot
+        self.action_counts = action_counts
+        strides = [int(x) for x in np.cumprod((1,) + action_counts[::-1])[-2::-1]]
+        self.stride = strides[robot]
+        self.num_own = action_counts[robot]
+        self.num_joint = int(np.prod(action_counts))
+        joint = range(self.num_joint)
+        self.own = [(a // self.stride) % self.num_own for a in joint]
+        self.rest = [a - self.own[a] * self.stride for a in joint]
+        self.width = self.num_joint if self.joint_table else self.num_own
+        self._groups = [
+            itemgetter(*[a for a in joint if self.own[a] == b]) for b in range(self.num_own)
+        ]
+        self.stream = UniformStream(rng)
+        self.gamma, self.q_init = gamma, q_init
+        self.step_size, self.explore, self.temperature = step_size, explore, temperature
+        self.q: list[list[float]] = []
+        self.n_sa: list[list[int]] = []
+        self.n_s: list[int] = []
+        self.ensure_states(num_states)
+        self.explored = False
+
+    # ------------------------------------------------------------------ tables
+    def ensure_states(self, count: int) -> None:
+        """Grow the tables to hold state keys ``0..count-1``."""
+        for _ in range(len(self.q), count):
+            self.q.append([self.q_init] * self.width)
+            self.n_sa.append([0] * self.width)
+            self.n_s.append(0)
+
+    def column(self, joint: int) -> int:
+        return joint if self.joint_table else self.own[joint]
+
+    def own_values(self, s: int) -> list[float]:
+        """This robot's value of each own action in state `s`."""
+        row = self.q[s]
+        if not self.joint_table:
+            return row
+        if self.num_joint == self.num_own:
+            return list(row)
+        return [max(group(row)) for group in self._groups]
+
+    # ------------------------------------------------------------------ acting
+    def act(self, s: int, allowed: list[int] | None = None, explore: bool = True) -> int:
+        """Own action in state `s` (an index into this robot's Discrete space)."""
+        allowed = allowed if allowed is not None else range(self.num_own)
+        if explore and self.stream() < self.explore(self.n_s[s]):
+            self.explored = True
+            return self._boltzmann(s, allowed)
+        self.explored = False
+        return self._exploit(s, allowed, explore)
+
+    def _boltzmann(self, s: int, allowed) -> int:
+        values = self.own_values(s)
+        tau = self.temperature(self.n_s[s])
+        top = max(values[b] for b in allowed)
+        weights = [
+            math.exp((values[b] - top) / tau) if tau > 0 else float(values[b] == top)
+            for b in allowed
+        ]
+        target = self.stream() * sum(weights)
+        for b, w in zip(allowed, weights, strict=False):
+            target -= w
+            if target < 0:
+                return b
+        return allowed[-1]
+
+    def _greedy(self, values: list[float], allowed) -> int:
+        top = max(values[b] for b in allowed)
+        best = [b for b in allowed if values[b] == top]
+        return best[0] if len(best) == 1 else best[int(self.stream() * len(best))]
+
+    def _exploit(self, s: int, allowed, explore: bool) -> int:
+        return self._greedy(self.own_values(s), allowed)
+
+    # ------------------------------------------------------------------ learning
+    def observe(self, s: int, joint: int, reward: float, s2: int, terminated: bool) -> None:
+        c = self.column(joint)
+        counts = self.n_sa[s]
+        counts[c] += 1
+        self.n_s[s] += 1
+        row = self.q[s]
+        target = reward if terminated else reward + self.gamma * max(self.q[s2])
+        row[c] += self._rate(counts[c], target - row[c]) * (target - row[c])
+
+    def _rate(self, n: int, delta: float) -> float:
+        return self.step_size(n)
+
+    # ------------------------------------------------------------------ state
+    def tables(self) -> dict[str, np.ndarray]:
+        return {
+            "q": np.asarray(self.q, dtype=float).reshape(-1, self.width),
+            "n_sa": np.asarray(self.n_sa, dtype=np.int64).reshape(-1, self.width),
+            "n_s": np.asarray(self.n_s, dtype=np.int64),
+        }
+
+    def load_tables(self, tables: dict[str, np.ndarray]) -> None:
+        self.q = tables["q"].tolist()
+        self.n_sa = tables["n_sa"].tolist()
+        self.n_s = tables["n_s"].tolist()
+
+
+class CoordinatedQLearner(TabularLearner):
+    """Q-learning on joint actions + biased adaptive play (the paper's CQL)."""
+
+    def __init__(self, *args, k: int, m: int, epsilon: Epsilon, **kwargs) -> None:
+        self.k, self.m, self.epsilon = k, m, epsilon
+        self.history: list[deque] = []
+        self._global_min, self._at_global_min = 0, 0
+        super().__init__(*args, **kwargs)
+
+    def ensure_states(self, count: int) -> None:
+        added = max(0, count - len(self.q))
+        super().ensure_states(count)
+        for _ in range(added):
+            self.history.append(deque(maxlen=self.m))
+        if added:
+            if self._global_min > 0:
+                self._global_min, self._at_global_min = 0, 0
+            self._at_global_min += added * self.width
+
+    def _exploit(self, s: int, allowed, explore: bool) -> int:
+        history = self.history[s]
+        if len(history) < self.k:
+            if explore:  # too little history to play BAP: act as in exploration
+                self.explored = True
+                return self._boltzmann(s, allowed)
+            return self._greedy(self.own_values(s), allowed)
+        row = self.q[s]
+        eps = self.epsilon(min(self.n_sa[s]) if self.epsilon.scope == "state" else self._global_min)
+        return biased_play(
+            row, eps, history, self.k, self.own, self.rest, self.stride, allowed, self.stream
+        )
+
+    def observe(self, s: int, joint: int, reward: float, s2: int, terminated: bool) -> None:
+        if self.epsilon.scope == "global" and self.n_sa[s][joint] == self._global_min:
+            self._at_global_min -= 1
+            if self._at_global_min == 0:
+                self._global_min += 1
+                flat = [n for row in self.n_sa for n in row]
+                flat[s * self.width + joint] += 1
+                self._global_min = min(flat)
+                self._at_global_min = flat.count(self._global_min)
+        super().observe(s, joint, reward, s2, terminated)
+        self.history[s].append(joint)
+
+    def tables(self) -> dict[str, np.ndarray]:
+        out = super().tables()
+        hist = np.full((len(self.history), self.m), -1, dtype=np.int64)
+        for s, h in enumerate(self.history):
+            hist[s, : len(h)] = list(h)
+        out["history"] = hist
+        out["global_min"] = np.array([self._global_min, self._at_global_min], dtype=np.int64)
+        return out
+
+    def load_tables(self, tables: dict[str, np.ndarray]) -> None:
+        super().load_tables(tables)
+        self.history = [
+            deque((a for a in row if a >= 0), maxlen=self.m) for row in tables["history"]
+        ]
+        self._global_min, self._at_global_min = (int(x) for x in tables["global_min"])
+
+
+class JointActionQLearner(TabularLearner):
+    """Joint Q, but each robot plays its own part of an arg-max, ties broken on its own."""
+
+    def _exploit(self, s: int, allowed, explore: bool) -> int:
+        row = self.q[s]
+        top = max(row[a] for a in range(self.num_joint) if self.own[a] in allowed)
+        best = [a for a in range(self.num_joint) if row[a] == top and self.own[a] in allowed]
+        choice = best[0] if len(best) == 1 else best[int(self.stream() * len(best))]
+        return self.own[choice]
+
+
+class CentralQLearner(TabularLearner):
+    """One controller over the joint action: `act` returns a joint action index."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.num_own = self.num_joint  # it acts in the joint action space
+        self.own = list(range(self.num_joint))
+
+    def own_values(self, s: int) -> list[float]:
+        return self.q[s]
+
+
+class IndependentQLearner(TabularLearner):
+    """Q-learning over the robot's own actions, treating the others as part of the world."""
+
+    joint_table = False
+
+
+class HystereticQLearner(IndependentQLearner):
+    """Independent Q-learning with rate `alpha` for increases and `beta` < alpha for decreases."""
+
+    def __init__(self, *args, beta: float, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        if not 0 <= beta <= 1:
+            raise ValueError(f"beta must be in [0, 1], got {beta!r}")
+        self.beta = beta
+
+    def _rate(self, n: int, delta: float) -> float:
+        return self.step_size(n) if delta >= 0 else self.beta
+
+
+class DistributedQLearner(IndependentQLearner):
+    """Lauer & Riedmiller's distributed Q-learning: optimistic max update, sticky policy."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.policy: list[int] = [-1] * len(self.q)
+
+    def ensure_states(self, count: int) -> None:
+        super().ensure_states(count)
+        if hasattr(self, "policy"):
+            self.policy += [-1] * (count - len(self.policy))
+
+    def observe(self, s: int, joint: int, reward: float, s2: int, terminated: bool) -> None:
+        c = self.own[joint]
+        self.n_sa[s][c] += 1
+        self.n_s[s] += 1
+        row = self.q[s]
+        before = max(row)
+        target = reward if terminated else reward + self.gamma * max(self.q[s2])
+        if target > row[c]:
+            row[c] = target
+        if max(row) > before or self.policy[s] < 0:
+            self.policy[s] = self._greedy(row, range(self.num_own))
+
+    def _exploit(self, s: int, allowed, explore: bool) -> int:
+        chosen = self.policy[s]
+        if chosen >= 0 and chosen in allowed:
+            return chosen
+        return self._greedy(self.q[s], allowed)
+
+    def tables(self) -> dict[str, np.ndarray]:
+        return {**super().tables(), "policy": np.asarray(self.policy, dtype=np.int64)}
+
+    def load_tables(self, tables: dict[str, np.ndarray]) -> None:
+        super().load_tables(tables)
+        self.policy = tables["policy"].tolist()

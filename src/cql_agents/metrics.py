@@ -1,0 +1,134 @@
+"""Training metrics and evaluation.
+
+Logged every `log_interval` steps of `learn` (one plain dict per row, see `Logger`):
+
+| column | meaning |
+|---|---|
+| `step` | env steps so far |
+| `episodes` | episodes finished so far |
+| `episode_return` | mean undiscounted team return of the episodes finished in the interval |
+| `cumulative_reward` | sum of the team reward (first agent's reward) over all steps |
+| `collisions` | steps in the interval whose info reported ``"collision": True`` |
+| `coordination_probability` | fraction of the interval's decisions (all robots) not taken by exploration: for CQL, the share played by BAP (the paper's curve) |
+| `optimal_action_rate` | fraction of the interval's steps whose joint action is in ``argmax_a Q*(s, a)`` (envs with an exact model only) |
+| `wall_time`, `steps_per_second` | time since `learn` started, and throughput over the interval |
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+COLUMNS = (
+    "step",
+    "episodes",
+    "episode_return",
+    "cumulative_reward",
+    "collisions",
+    "coordination_probability",
+    "optimal_action_rate",
+    "wall_time",
+    "steps_per_second",
+)
+
+
+class Logger:
+    """Rows of metrics; `to_csv` writes them."""
+
+    def __init__(self) -> None:
+        self.records: list[dict] = []
+
+    def record(self, row: dict) -> None:
+        self.records.append(row)
+
+    def to_csv(self, path: str | Path) -> None:
+        with open(path, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(COLUMNS), extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(self.records)
+
+
+@dataclass
+class IntervalStats:
+    """Counters of one logging interval."""
+
+    steps: int = 0
+    decisions: int = 0
+    coordinated: int = 0
+    optimal: int = 0
+    collisions: int = 0
+    returns_sum: float = 0.0
+    episodes: int = 0
+
+    def row(self, optimal_known: bool) -> dict:
+        nan = math.nan
+        return {
+            "episode_return": self.returns_sum / self.episodes if self.episodes else nan,
+            "collisions": self.collisions,
+            "coordination_probability": self.coordinated / self.decisions
+            if self.decisions
+            else nan,
+            "optimal_action_rate": self.optimal / self.steps
+            if optimal_known and self.steps
+            else nan,
+        }
+
+
+def optimal_action_mask(model, tol: float = 1e-6) -> np.ndarray:
+    """``mask[s, a]``: joint action a is optimal in state s under Q* (value iteration)."""
+    from topo_nav_env.solve import value_iteration
+
+    q = value_iteration(model)
+    return q >= q.max(axis=1, keepdims=True) - tol
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Outcome of greedy evaluation episodes."""
+
+    episodes: int
+    success_rate: float  # reached the joint goal with no collision on the way
+    collision_rate: float  # episodes with at least one collision
+    mean_discounted_return: float
+    mean_length: float
+
+    def coordinated(self, optimal_value: float | None, success: float = 0.99, ratio: float = 0.98):
+        """The benchmark criterion: success >= 99% and return >= 98% of V*(start)."""
+        ok = self.success_rate >= success
+        if optimal_value is not None:
+            ok = ok and self.mean_discounted_return >= ratio * optimal_value
+        return ok
+
+
+def evaluate(policy, env, episodes: int = 200, seed: int = 0, gamma: float | None = None):
+    """Run `episodes` episodes of ``policy.predict`` on the ParallelEnv `env`."""
+    model = getattr(env.unwrapped, "model", None)
+    gamma = gamma if gamma is not None else (model.gamma if model is not None else 0.95)
+    successes = collided = 0
+    returns, lengths = [], []
+    for episode in range(episodes):
+        observations, infos = env.reset(seed=seed + episode)
+        total, discount, steps, hit, reached = 0.0, 1.0, 0, False, False
+        while env.agents:
+            actions = policy.predict(observations)
+            observations, rewards, terminations, _, infos = env.step(actions)
+            total += discount * next(iter(rewards.values()))
+            discount *= gamma
+            steps += 1
+            hit = hit or any(info.get("collision", False) for info in infos.values())
+            reached = reached or all(terminations.values())
+        successes += reached and not hit
+        collided += hit
+        returns.append(total)
+        lengths.append(steps)
+    return Evaluation(
+        episodes,
+        successes / episodes,
+        collided / episodes,
+        float(np.mean(returns)),
+        float(np.mean(lengths)),
+    )

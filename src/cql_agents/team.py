@@ -1,0 +1,487 @@
+"""The SB3-like front over one learner per robot: `learn`, `predict`, `save`/`load`, `act`/`observe`.
+
+`TabularTeam` owns an `EnvAdapter` and one `TabularLearner` per agent (one per team for
+`CentralQ`), each built from its own seeded stream: ``SeedSequence(seed).spawn`` gives, in order,
+the env's seed, then per robot a learning stream and a `predict` stream. Subclasses only name their
+learner and add their own hyperparameters.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cql_agents.adapters import EnvAdapter, as_parallel
+from cql_agents.learners import (
+    CentralQLearner,
+    CoordinatedQLearner,
+    DistributedQLearner,
+    HystereticQLearner,
+    IndependentQLearner,
+    JointActionQLearner,
+    TabularLearner,
+)
+from cql_agents.metrics import IntervalStats, Logger, optimal_action_mask
+from cql_agents.schedules import Epsilon, PowerDecay, StepSize
+from cql_agents.streams import UniformStream
+
+BACKENDS = ("python", "numba")
+
+
+class TabularTeam:
+    """Base class of the tabular multi-robot learners.
+
+    Args:
+        env: a PettingZoo ParallelEnv (or a parallelizable AEC env) with Discrete actions.
+        seed: seeds every random stream (env resets, each robot's learning and predict streams).
+        gamma: discount; default the env model's ``gamma`` or 0.95.
+        q_init: initial Q-value of every pair (optimism drives exploration).
+        omega: step size ``1 / n(s, a) ** omega``; `alpha` (a constant) replaces it when given.
+        explore_start, explore_scale, explore_power: ``p_explore(n) = start (1 + n/scale)^-power``
+            with ``n`` the visits of the state (GLIE when ``power <= 1``).
+        temperature_start, temperature_scale, temperature_power: the Boltzmann temperature,
+            same form.
+        state_fn: ``state_fn(env) -> value`` replaces the state key (see `cql_agents.adapters`).
+        backend: "python", or "numba" for envs with an exact model (needs the ``[fast]`` extra).
+    """
+
+    learner_class: type[TabularLearner] = TabularLearner
+    central = False
+
+    def __init__(
+        self,
+        env: Any,
+        *,
+        seed: int | None = None,
+        gamma: float | None = None,
+        q_init: float = 20.0,
+        omega: float = 0.8,
+        alpha: float | None = None,
+        explore_start: float = 1.0,
+        explore_scale: float = 10.0,
+        explore_power: float = 1.0,
+        temperature_start: float = 5.0,
+        temperature_scale: float = 10.0,
+        temperature_power: float = 0.5,
+        state_fn: Callable | None = None,
+        backend: str = "python",
+    ) -> None:
+        self.adapter = EnvAdapter(env, state_fn)
+        self.env = self.adapter.env
+        model = self.adapter.model
+        gamma = (model.gamma if model is not None else 0.95) if gamma is None else gamma
+        if not isinstance(gamma, int | float) or not 0 < gamma <= 1:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+        if not isinstance(q_init, int | float) or not np.isfinite(q_init):
+            raise ValueError(f"q_init must be a finite number, got {q_init!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.hyperparameters: dict[str, Any] = {
+            "seed": seed,
+            "gamma": float(gamma),
+            "q_init": float(q_init),
+            "omega": omega,
+            "alpha": alpha,
+            "explore_start": explore_start,
+            "explore_scale": explore_scale,
+            "explore_power": explore_power,
+            "temperature_start": temperature_start,
+            "temperature_scale": temperature_scale,
+            "temperature_power": temperature_power,
+            **self._extra_hyperparameters(),
+        }
+        self.step_size = StepSize(omega, alpha)
+        if explore_start > 1:
+            raise ValueError(f"explore_start is a probability, must be <= 1, got {explore_start}")
+        self.explore = PowerDecay(explore_start, explore_scale, explore_power, "explore")
+        self.temperature = PowerDecay(
+            temperature_start, temperature_scale, temperature_power, "temperature"
+        )
+        self.backend = backend
+        self.seed = seed
+        seeds = np.random.SeedSequence(seed).spawn(1 + 2 * len(self.adapter.agents))
+        self._env_seed = int(seeds[0].generate_state(1)[0])
+        self.learners = [
+            self._make_learner(k, np.random.default_rng(seeds[1 + 2 * k]))
+            for k in range(1 if self.central else len(self.adapter.agents))
+        ]
+        self._predict_streams = [
+            UniformStream(np.random.default_rng(seeds[2 + 2 * k]))
+            for k in range(len(self.learners))
+        ]
+        self.num_timesteps = 0
+        self.logger = Logger()
+        self._optimal: np.ndarray | None = None
+        self._last_key: int | None = None
+        self._env_needs_reset = True
+
+    def _extra_hyperparameters(self) -> dict[str, Any]:
+        return {}
+
+    def _learner_kwargs(self) -> dict[str, Any]:
+        return {}
+
+    def _make_learner(self, k: int, rng: np.random.Generator) -> TabularLearner:
+        return self.learner_class(
+            k,
+            self.adapter.action_counts,
+            self.adapter.num_states or 0,
+            rng,
+            self.hyperparameters["gamma"],
+            self.hyperparameters["q_init"],
+            self.step_size,
+            self.explore,
+            self.temperature,
+            **self._learner_kwargs(),
+        )
+
+    # ------------------------------------------------------------------ acting
+    def _key(self, key: int) -> int:
+        if key >= len(self.learners[0].q):
+            for learner in self.learners:
+                learner.ensure_states(key + 1)
+        return key
+
+    def _allowed(self, agent: str, observations: dict, infos: dict | None) -> list[int] | None:
+        mask = self.adapter.mask(agent, observations, infos)
+        if mask is None:
+            return None
+        allowed = np.flatnonzero(mask).tolist()
+        if not allowed:
+            raise ValueError(f"the action mask of {agent} allows no action")
+        return allowed
+
+    def _decide(self, key: int, observations: dict, infos: dict | None, explore: bool) -> dict:
+        agents = [a for a in self.adapter.agents if a in observations]
+        starts = self.adapter.action_starts
+        if self.central:
+            joint = self.learners[0].act(key, None, explore)
+            own = self.adapter.own_actions(joint)
+            return {a: own[i] + starts[i] for i, a in enumerate(self.adapter.agents) if a in agents}
+        actions = {}
+        for k, agent in enumerate(self.adapter.agents):
+            if agent in observations:
+                allowed = self._allowed(agent, observations, infos)
+                actions[agent] = self.learners[k].act(key, allowed, explore) + starts[k]
+        return actions
+
+    def act(self, observations: dict, infos: dict | None = None) -> dict[str, int]:
+        """Actions for a training step (exploration on); pair each call with `observe`."""
+        self._last_key = self._key(self.adapter.state_key(observations))
+        return self._decide(self._last_key, observations, infos, explore=True)
+
+    def observe(
+        self,
+        observations: dict,
+        actions: dict,
+        rewards: dict,
+        next_observations: dict,
+        terminations: dict,
+        truncations: dict,
+    ) -> None:
+        """Learn from one transition (truncation bootstraps, termination does not)."""
+        key = self._last_key
+        if key is None:
+            key = self._key(self.adapter.state_key(observations))
+        next_key = self._key(self.adapter.state_key(next_observations))
+        joint = self.adapter.joint_index(actions)
+        if self.central:
+            reward = next(iter(rewards.values()))
+            self.learners[0].observe(key, joint, reward, next_key, any(terminations.values()))
+        else:
+            for k, agent in enumerate(self.adapter.agents):
+                if agent in rewards:
+                    self.learners[k].observe(
+                        key, joint, rewards[agent], next_key, bool(terminations.get(agent))
+                    )
+        self._last_key = None
+
+    def predict(
+        self, observations: dict, deterministic: bool = True, state: Any = None
+    ) -> dict[str, int]:
+        """Each robot's action, exploration off: BAP keeps the learned convention.
+
+        `state` gives the state key's source value for envs keyed by ``env.state()``.
+        """
+        for agent, obs in observations.items():
+            if agent not in self.adapter.agents:
+                raise ValueError(f"unknown agent {agent!r}; agents are {self.adapter.agents}")
+            space = self.env.observation_space(agent)
+            if not space.contains(obs):
+                raise ValueError(f"observation of {agent} is outside {space}: {obs!r}")
+        if state is not None:
+            key = self.adapter._key(state)
+        else:
+            key = self.adapter.key_of_observations(observations)
+        key = self._key(key)
+        streams = [learner.stream for learner in self.learners]
+        if deterministic:
+            for learner, stream in zip(self.learners, self._predict_streams, strict=True):
+                learner.stream = stream
+        try:
+            return self._decide(key, observations, None, explore=not deterministic)
+        finally:
+            for learner, stream in zip(self.learners, streams, strict=True):
+                learner.stream = stream
+
+    # ------------------------------------------------------------------ learning loop
+    def learn(
+        self,
+        total_timesteps: int,
+        callback: Callable[[dict], bool | None] | None = None,
+        log_interval: int = 1000,
+        progress_bar: bool = False,
+    ) -> TabularTeam:
+        """Train for `total_timesteps` env steps; returns self.
+
+        `callback(row)` is called with every logged row; returning False stops training.
+        """
+        for name, value in (("total_timesteps", total_timesteps), ("log_interval", log_interval)):
+            if not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.backend == "numba":
+            from cql_agents.fast import learn_compiled
+
+            return learn_compiled(self, total_timesteps, callback, log_interval, progress_bar)
+        model = self.adapter.model
+        if self._optimal is None and model is not None and self.adapter.keyed_by == "model":
+            self._optimal = optimal_action_mask(model)
+        env, adapter = self.env, self.adapter
+        if self._env_needs_reset:
+            self._observations, self._infos = env.reset(seed=self._env_seed)
+            self._env_needs_reset = False
+            self._episode_return, self._episodes, self._cumulative = 0.0, 0, 0.0
+        observations, infos = self._observations, self._infos
+        stats, start, tick = IntervalStats(), time.perf_counter(), time.perf_counter()
+        progress = _Progress(total_timesteps) if progress_bar else None
+        optimal = self._optimal
+        for _ in range(total_timesteps):
+            key = self._last_key = self._key(adapter.state_key(observations))
+            actions = self._decide(key, observations, infos, explore=True)
+            for learner in self.learners:
+                stats.decisions += 1
+                stats.coordinated += not learner.explored
+            next_observations, rewards, terminations, truncations, infos = env.step(actions)
+            if optimal is not None:
+                stats.optimal += bool(optimal[key, adapter.joint_index(actions)])
+            self.observe(
+                observations, actions, rewards, next_observations, terminations, truncations
+            )
+            reward = next(iter(rewards.values()))
+            self._episode_return += reward
+            self._cumulative += reward
+            stats.steps += 1
+            stats.collisions += any(info.get("collision", False) for info in infos.values())
+            observations = next_observations
+            self.num_timesteps += 1
+            if not env.agents:
+                stats.returns_sum += self._episode_return
+                stats.episodes += 1
+                self._episodes += 1
+                self._episode_return = 0.0
+                observations, infos = env.reset()
+            if self.num_timesteps % log_interval == 0:
+                now = time.perf_counter()
+                row = self._log_row(stats, now - start, stats.steps / max(now - tick, 1e-9))
+                stats, tick = IntervalStats(), now
+                if progress:
+                    progress.update(self.num_timesteps)
+                if callback is not None and callback(row) is False:
+                    break
+        self._observations, self._infos = observations, infos
+        if progress:
+            progress.close()
+        return self
+
+    def _log_row(self, stats: IntervalStats, wall: float, rate: float) -> dict:
+        row = {
+            "step": self.num_timesteps,
+            "episodes": self._episodes,
+            "cumulative_reward": self._cumulative,
+            **stats.row(self._optimal is not None),
+            "wall_time": wall,
+            "steps_per_second": rate,
+        }
+        self.logger.record(row)
+        return row
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | Path) -> None:
+        """Write hyperparameters, tables, counters and random-stream states to an ``.npz``."""
+        meta = {
+            "class": type(self).__name__,
+            "hyperparameters": self.hyperparameters,
+            "signature": self.adapter.signature(),
+            "num_timesteps": self.num_timesteps,
+            "streams": [learner.stream.get_state() for learner in self.learners],
+            "predict_streams": [stream.get_state() for stream in self._predict_streams],
+            "logger": self.logger.records,
+        }
+        arrays = {"meta": np.array(json.dumps(meta, default=_json_default))}
+        for k, learner in enumerate(self.learners):
+            for name, table in learner.tables().items():
+                arrays[f"robot{k}/{name}"] = table
+        with open(path, "wb") as handle:
+            np.savez_compressed(handle, **arrays)
+
+    @classmethod
+    def load(cls, path: str | Path, env: Any, **overrides) -> TabularTeam:
+        """A model saved by `save`, bound to `env` (which must have the same agents and spaces)."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["meta"]))
+                arrays = {name: data[name] for name in data.files if name != "meta"}
+        except (OSError, ValueError, KeyError, json.JSONDecodeError) as error:
+            raise ValueError(f"{path} is not a saved topo-nav model: {error}") from None
+        if meta.get("class") != cls.__name__:
+            raise ValueError(f"{path} holds a {meta.get('class')} model, not a {cls.__name__}")
+        hyper = {**meta["hyperparameters"], **overrides}
+        team = cls(env, **hyper)
+        saved, current = meta["signature"], team.adapter.signature()
+        for field_name in current:
+            if saved.get(field_name) != current[field_name]:
+                raise ValueError(
+                    f"{path} was saved for another env: its {field_name} is "
+                    f"{saved.get(field_name)!r}, this env's is {current[field_name]!r}"
+                )
+        for k, learner in enumerate(team.learners):
+            prefix = f"robot{k}/"
+            learner.load_tables(
+                {n[len(prefix) :]: a for n, a in arrays.items() if n.startswith(prefix)}
+            )
+            learner.stream.set_state(meta["streams"][k])
+            team._predict_streams[k].set_state(meta["predict_streams"][k])
+        team.num_timesteps = meta["num_timesteps"]
+        team.logger.records = meta["logger"]
+        return team
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    raise TypeError(f"cannot save {type(value).__name__}")
+
+
+class _Progress:
+    """A dependency-free progress line on stderr."""
+
+    def __init__(self, total: int) -> None:
+        self.total, self.start = total, time.perf_counter()
+        self.first: int | None = None
+
+    def update(self, step: int) -> None:
+        self.first = step if self.first is None else self.first
+        rate = step / max(time.perf_counter() - self.start, 1e-9)
+        print(f"\r{step:,} steps  {rate:,.0f} steps/s", end="", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        print(file=sys.stderr)
+
+
+# ---------------------------------------------------------------------- the algorithms
+class CQL(TabularTeam):
+    """Coordinated Q-learning: Q-learning on joint actions + biased adaptive play.
+
+    Extra args: `k` (K-sample size, 3), `m` (history length, default ``K (N + 2)``; smaller values
+    are rejected), `epsilon_c` (0.5), `epsilon_p` (0.4), `epsilon_scope` ("state" or "global").
+    """
+
+    learner_class = CoordinatedQLearner
+
+    def __init__(
+        self,
+        env: Any,
+        *,
+        k: int = 3,
+        m: int | None = None,
+        epsilon_c: float = 0.5,
+        epsilon_p: float = 0.4,
+        epsilon_scope: str = "state",
+        **kwargs,
+    ) -> None:
+        n = len(as_parallel(env).possible_agents)
+        if not isinstance(k, int) or k < 1:
+            raise ValueError(f"k (the K-sample size) must be an integer >= 1, got {k!r}")
+        m = k * (n + 2) if m is None else m
+        if not isinstance(m, int) or m < k * (n + 2):
+            raise ValueError(
+                f"m (history length) must be an integer >= k(N+2) = {k * (n + 2)} "
+                f"for k={k}, N={n} (Theorem 1), got {m!r}"
+            )
+        self._cql = {"k": k, "m": m, "epsilon": Epsilon(epsilon_c, epsilon_p, epsilon_scope)}
+        self._cql_hyper = {
+            "k": k,
+            "m": m,
+            "epsilon_c": epsilon_c,
+            "epsilon_p": epsilon_p,
+            "epsilon_scope": epsilon_scope,
+        }
+        super().__init__(env, **kwargs)
+
+    def _extra_hyperparameters(self) -> dict[str, Any]:
+        return dict(self._cql_hyper)
+
+    def _learner_kwargs(self) -> dict[str, Any]:
+        return dict(self._cql)
+
+
+class JointActionQ(TabularTeam):
+    """Joint-action Q-learning with independent arg-max play: mis-coordinates on ties."""
+
+    learner_class = JointActionQLearner
+
+
+class CentralQ(TabularTeam):
+    """One controller chooses the joint action: the upper bound that needs communication."""
+
+    learner_class = CentralQLearner
+    central = True
+
+
+class IndependentQ(TabularTeam):
+    """Independent learners: each robot's Q over its own actions only."""
+
+    learner_class = IndependentQLearner
+
+
+class DistributedQ(TabularTeam):
+    """Distributed Q-learning (Lauer & Riedmiller 2000): optimistic updates, sticky policies."""
+
+    learner_class = DistributedQLearner
+
+
+class HystereticQ(TabularTeam):
+    """Hysteretic Q-learning (Matignon et al. 2007): step `alpha` up, `beta` down.
+
+    Defaults: constant ``alpha = 0.1`` and ``beta = 0.01``.
+    """
+
+    learner_class = HystereticQLearner
+
+    def __init__(self, env: Any, *, beta: float = 0.01, alpha: float | None = 0.1, **kwargs):
+        self._beta = beta
+        super().__init__(env, alpha=alpha, **kwargs)
+
+    def _extra_hyperparameters(self) -> dict[str, Any]:
+        return {"beta": self._beta}
+
+    def _learner_kwargs(self) -> dict[str, Any]:
+        return {"beta": self._beta}
+
+
+ALGORITHMS: dict[str, type[TabularTeam]] = {
+    "cql": CQL,
+    "independent-q": IndependentQ,
+    "joint-action-q": JointActionQ,
+    "distributed-q": DistributedQ,
+    "hysteretic-q": HystereticQ,
+    "central-q": CentralQ,
+}
