@@ -1,0 +1,81 @@
+"""Throughput of `BeliefStateWrapper` on the maze, next to the unwrapped maze step.
+
+Usage::
+
+    python benchmarks/belief_throughput.py [--steps 20000] [--repeats 7] [--noise 0.1]
+
+Random joint actions are drawn in advance as dicts of Python ints; each repeat steps every
+configuration through the same actions (resetting when an episode ends), the configurations
+interleaved so background load hits them alike. Printed: the median steps/s over the repeats by
+wall clock (what the targets refer to) and by process CPU time (insensitive to other processes on
+the machine), with the load average, and the issue 4 targets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+
+from topo_nav_env import maze_v0
+from topo_nav_env.wrappers import BeliefStateWrapper
+
+TARGETS = {"wrapped mls": 50_000, "wrapped belief": 10_000}
+
+
+def run_once(env, actions) -> tuple[float, float]:
+    """(wall seconds, CPU seconds) for stepping through `actions`."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    for act in actions:
+        if not env.agents:
+            env.reset()
+        env.step(act)
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--noise", type=float, default=0.1)
+    args = parser.parse_args()
+    if args.repeats < 5:
+        parser.error("use at least 5 repeats")
+
+    rng = np.random.default_rng(0)
+    draws = rng.integers(0, 3, size=(args.steps, 2)).tolist()
+    actions = [{"robot_0": a, "robot_1": b} for a, b in draws]
+    envs = {
+        "unwrapped": maze_v0.parallel_env(),
+        "wrapped mls": BeliefStateWrapper(maze_v0.parallel_env(), args.noise, "mls", seed=0),
+        "wrapped belief": BeliefStateWrapper(maze_v0.parallel_env(), args.noise, "belief", seed=0),
+    }
+    for env in envs.values():
+        env.reset(seed=0)
+        run_once(env, actions[:2000])  # warm-up: caches, lazily built rows
+    walls: dict[str, list[float]] = {name: [] for name in envs}
+    cpus: dict[str, list[float]] = {name: [] for name in envs}
+    for _ in range(args.repeats):
+        for name, env in envs.items():
+            wall, cpu = run_once(env, actions)
+            walls[name].append(args.steps / wall)
+            cpus[name].append(args.steps / cpu)
+
+    print(
+        f"maze, sensor_noise={args.noise}, {args.steps} steps x {args.repeats} repeats, "
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
+    )
+    print(f"{'configuration':<16}{'wall steps/s':>14}{'CPU steps/s':>14}{'target':>10}  result")
+    for name in envs:
+        wall, cpu = statistics.median(walls[name]), statistics.median(cpus[name])
+        target = TARGETS.get(name)
+        verdict = "" if target is None else ("PASS" if wall >= target else "below (wall)")
+        shown = "-" if target is None else f"{target:,}"
+        print(f"{name:<16}{wall:>14,.0f}{cpu:>14,.0f}{shown:>10}  {verdict}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,9 @@
+"""Wrappers over the topo_nav worlds (PettingZoo `ParallelEnv` wrappers).
+
+- `BeliefStateWrapper`: noisy joint-position sensing with an exact Bayes filter (the paper's
+  section 5 setting); agents act on the most likely joint pose or on the belief vector.
+"""
+
+from topo_nav_env.wrappers.belief import BeliefStateWrapper
+
+__all__ = ["BeliefStateWrapper"]
