@@ -62,10 +62,6 @@ class CentralEnv(gymnasium.Env):
             "render_fps": getattr(self.par_env, "metadata", {}).get("render_fps", 4),
         }
 
-    @property
-    def unwrapped_parallel(self):
-        return self.par_env
-
     def _info(self, infos: dict) -> dict:
         info: dict[str, Any] = {}
         for agent in self.codec.agents:

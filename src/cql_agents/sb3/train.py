@@ -164,11 +164,13 @@ def train_sb3(
     algo_kwargs: dict | None = None,
     torch_threads: int | None = 1,
     verbose: int = 0,
+    callback: Any = None,
 ) -> SB3Policy:
     """Train SB3 `algo` in `mode` on ``env_fn()`` for `total_timesteps` environment steps.
 
     ``torch.set_num_threads(torch_threads)`` is applied first (1 by default: small networks train
-    several times faster on one thread; None leaves torch's setting alone).
+    several times faster on one thread; None leaves torch's setting alone). `callback` is passed
+    to SB3's ``learn``.
     """
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {sorted(ALGOS)}, got {algo!r}")
@@ -197,6 +199,6 @@ def train_sb3(
     model = ALGOS[algo](
         "MlpPolicy", venv, policy_kwargs=net, seed=seed, verbose=verbose, device="cpu", **kwargs
     )
-    model.learn(total_timesteps=int(total_timesteps) * per_step)
+    model.learn(total_timesteps=int(total_timesteps) * per_step, callback=callback)
     venv.close()
     return SB3Policy(model, algo, mode, codec)

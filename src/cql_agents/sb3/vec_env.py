@@ -82,7 +82,7 @@ class SharedVecEnv(VecEnv):
     # ------------------------------------------------------------------ seeding and reset
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         if seed is None:
-            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))
+            seed = int(np.random.default_rng().integers(0, np.iinfo(np.uint32).max))
         self._copy_seeds = [int(seed) + i for i in range(self.n_copies)]
         self._seeds = [s for s in self._copy_seeds for _ in range(self.n_agents)]
         return self._seeds
