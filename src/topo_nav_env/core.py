@@ -10,6 +10,8 @@ stepper and the compiled learners use, so every stepper gives the same trajector
 from __future__ import annotations
 
 import bisect
+import weakref
+from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -64,16 +66,15 @@ def validate_world(world: World) -> None:
         node = int(world.motion.pose_node[pose])
         if world.map.distances_from(node)[goal] is None:
             raise ValueError(
-                f"goal {names[goal]!r} of robot_{robot} is unreachable from its start {names[node]!r}"
+                f"goal {names[goal]!r} of robot_{robot} is unreachable from its start "
+                f"{names[node]!r}"
             )
         start_nodes.append(node)
     for robots, what in ((start_nodes, "start"), (list(goals), "goal")):
         for i, node in enumerate(robots):
             if node in robots[:i]:
                 other = robots.index(node)
-                raise ValueError(
-                    f"robot_{other} and robot_{i} share the {what} {names[node]!r}"
-                )
+                raise ValueError(f"robot_{other} and robot_{i} share the {what} {names[node]!r}")
     if start_nodes == list(goals):
         raise ValueError("every robot starts at its goal: the episode would be over at reset")
 
@@ -109,6 +110,73 @@ def _reward_codes(model: TabularModel) -> tuple[np.ndarray, list[float]]:
         if seen.size:
             rewards[code] = float(seen[0])
     return codes, rewards
+
+
+class _StepTables:
+    """What `TeamNavEnv.step` reads, built once per model and shared by its environments.
+
+    Row ``key = state * num_joint_actions + joint_action`` becomes, on first visit, one flat tuple:
+    the k cumulative probabilities of its outcomes of positive probability, then k outcome tuples
+    ``(next_state, reward, collision, terminated, observation)``. Dropping probability-0 outcomes
+    (zero-width intervals of [0, 1), in their original order) keeps ``o = #{cdf <= u}`` picking
+    the same outcome for every ``u`` as the padded rows the batch stepper uses. Equal floats and
+    equal outcomes are one shared object each, so the rows stay small and cache-friendly.
+    """
+
+    def __init__(self, model: TabularModel) -> None:
+        reward_codes, self.code_rewards = _reward_codes(model)
+        num_outcomes = model.num_outcomes
+        probs = model.next_probs.reshape(-1, num_outcomes)
+        order = np.argsort(probs <= 0, axis=1, kind="stable")  # positive outcomes first
+        self.cdf = np.take_along_axis(model.next_cdf.reshape(-1, num_outcomes), order, axis=1)
+        codes = (model.next_states * 4 + reward_codes).reshape(-1, num_outcomes)
+        self.codes = np.take_along_axis(codes, order, axis=1)
+        self.widths = (probs > 0).sum(axis=1).tolist()
+        self.rows: list[tuple | None] = [None] * len(self.widths)
+        self.terminal = model.terminal.tolist()
+        poses = np.asarray(model.decode(np.arange(model.num_states)), dtype=np.int64)
+        poses.flags.writeable = False
+        self.poses = poses
+        self.obs: list[np.ndarray | None] = [None] * model.num_states
+        self._floats: dict[float, float] = {}
+        self._outcomes: dict[int, tuple] = {}
+
+    def observation(self, state: int) -> np.ndarray:
+        obs = self.obs[state]
+        if obs is None:
+            obs = self.obs[state] = self.poses[state]  # a read-only view
+        return obs
+
+    def outcome(self, code: int) -> tuple:
+        out = self._outcomes.get(code)
+        if out is None:
+            state = code >> 2
+            reward, collision = self.code_rewards[code & 3], code & 1 == 1
+            out = (state, reward, collision, self.terminal[state], self.observation(state))
+            self._outcomes[code] = out
+        return out
+
+    def row(self, key: int) -> tuple:
+        width = self.widths[key]
+        cdf = self.cdf[key, :width].tolist()
+        cdf[-1] = 1.0
+        floats = self._floats
+        row = tuple(
+            [floats.setdefault(x, x) for x in cdf]
+            + [self.outcome(code) for code in self.codes[key, :width].tolist()]
+        )
+        self.rows[key] = row
+        return row
+
+
+_STEP_TABLES: weakref.WeakKeyDictionary[TabularModel, _StepTables] = weakref.WeakKeyDictionary()
+
+
+def _step_tables(model: TabularModel) -> _StepTables:
+    tables = _STEP_TABLES.get(model)
+    if tables is None:
+        tables = _STEP_TABLES[model] = _StepTables(model)
+    return tables
 
 
 def _check_positive_int(name: str, value: Any) -> int:
@@ -174,10 +242,9 @@ class TeamNavEnv(ParallelEnv):
             for agent, stride in zip(self.possible_agents, strides, strict=True)
         ]
         self._num_joint_actions = num_actions
-        self._terminal = self.model.terminal.tolist()
-        self._reward_codes, self._code_rewards = _reward_codes(self.model)
-        self._rows: list[list | None] = [None] * (self.model.num_states * num_actions)
-        self._obs_cache: list[np.ndarray | None] = [None] * self.model.num_states
+        tables = _step_tables(self.model)
+        self._tables, self._code_rewards = tables, tables.code_rewards
+        self._rows, self._obs_cache, self._terminal = tables.rows, tables.obs, tables.terminal
         self._initial_cdf = np.cumsum(self.model.initial).tolist()
         self._initial_cdf[-1] = 1.0
         self.np_random, self._np_random_seed = seeding.np_random(None)
@@ -214,12 +281,7 @@ class TeamNavEnv(ParallelEnv):
         return self._uniforms[i]
 
     def _observation(self, state: int) -> np.ndarray:
-        obs = self._obs_cache[state]
-        if obs is None:
-            obs = np.asarray(self.model.decode(state), dtype=np.int64)
-            obs.flags.writeable = False
-            self._obs_cache[state] = obs
-        return obs
+        return self._tables.observation(state)
 
     def reset(
         self, seed: int | None = None, options: dict | None = None
@@ -238,7 +300,7 @@ class TeamNavEnv(ParallelEnv):
 
     def _state_option(self, value) -> int:
         """``options["state"]``: a joint state index or a sequence of per-robot poses."""
-        if isinstance(value, Sequence | np.ndarray):
+        if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str):
             state = self.model.encode(np.asarray(value))
         elif type(value) in _INT_TYPES and 0 <= value < self.model.num_states:
             state = int(value)
@@ -247,19 +309,6 @@ class TeamNavEnv(ParallelEnv):
         if self._terminal[state]:
             raise ValueError(f"options['state'] {value!r} is terminal")
         return state
-
-    def _row(self, key: int) -> list:
-        """The (state, joint action) row as one flat list without its probability-0 padding:
-        k cumulative probabilities, then k outcome codes ``next_state * 4 + reward_code``."""
-        s, a = divmod(key, self._num_joint_actions)
-        model = self.model
-        keep = model.next_probs[s, a] > 0
-        cdf = model.next_cdf[s, a][keep]
-        cdf[-1] = 1.0
-        codes = model.next_states[s, a][keep] * 4 + self._reward_codes[s, a][keep]
-        row = cdf.tolist() + codes.tolist()
-        self._rows[key] = row
-        return row
 
     def _joint_action(self, actions: dict) -> int:
         joint = 0
@@ -287,30 +336,40 @@ class TeamNavEnv(ParallelEnv):
             a = actions[agent]
             if type(a) not in _INT_TYPES:
                 raise TypeError(f"action of {agent} must be an integer, got {a!r}")
-            raise ValueError(
-                f"action {a!r} of {agent} is outside Discrete({self._action_space.n})"
-            )
+            if 0 <= a < self._action_space.n:
+                continue
+            raise ValueError(f"action {a!r} of {agent} is outside Discrete({self._action_space.n})")
         raise AssertionError("unreachable")  # pragma: no cover
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         agents = self.agents
         if not agents:
             raise ValueError("step() called after every agent is done; call reset() first")
-        key = self._state * self._num_joint_actions + self._joint_action(actions)
-        row = self._rows[key] or self._row(key)
+        # validation inlined from `_joint_action` (this is the hot path)
+        key = self._state * self._num_joint_actions
+        try:
+            for agent, table in self._action_tables:
+                a = actions[agent]
+                key += table[a]
+                if type(a) not in _INT_TYPES:
+                    raise KeyError(agent)
+        except (KeyError, TypeError):
+            self._raise_for_actions(actions)
+        if len(actions) != len(self._action_tables):
+            self._raise_for_actions(actions)
+        row = self._rows[key] or self._tables.row(key)
         i = self._next_uniform
         if i == len(self._uniforms):
             self._uniforms, i = self.np_random.random(_UNIFORM_BLOCK).tolist(), 0
         self._next_uniform = i + 1
         width = len(row) >> 1
-        code = row[width + bisect.bisect_right(row, self._uniforms[i], 0, width)]
-        state = self._state = code >> 2
-        reward, collision = self._code_rewards[code & 3], code & 1 == 1
+        state, reward, collision, terminated, obs = row[
+            width + bisect_right(row, self._uniforms[i], 0, width)
+        ]
+        self._state = state
         self.last_collision = collision
         self._cycles += 1
-        terminated = self._terminal[state]
         truncated = not terminated and self._cycles >= self.max_cycles
-        obs = self._observation(state)
         result = (
             dict.fromkeys(agents, obs),
             dict.fromkeys(agents, reward),

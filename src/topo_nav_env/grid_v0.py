@@ -40,7 +40,9 @@ class raw_env(TeamNavEnv):
     def __init__(self, size: int = 3, success_prob: float = 0.9, **kwargs) -> None:
         self.size = _check_positive_int("size", size)
         if self.size < 2:
-            raise ValueError(f"size must be at least 2 (the robots need distinct corners), got {size}")
+            raise ValueError(
+                f"size must be at least 2 (the robots need distinct corners), got {size}"
+            )
         self.success_prob = success_prob
         super().__init__(**kwargs)
 

@@ -107,8 +107,12 @@ class TopologicalMap:
     @classmethod
     def from_ascii(cls, text: str) -> TopologicalMap:
         """Parse a map: ``#`` wall, ``.`` free, ``A``/``a`` start/goal of robot 0, and so on."""
-        lines = [line.rstrip() for line in text.strip("\n").splitlines()]
-        lines = [line for line in lines if line]
+        lines = [line.rstrip() for line in text.splitlines()]
+        # blank lines around the map are layout; a blank line inside it is a row of walls
+        while lines and not lines[0]:
+            lines.pop(0)
+        while lines and not lines[-1]:
+            lines.pop()
         if not lines:
             raise ValueError("the ASCII map is empty")
         width = max(len(line) for line in lines)

@@ -182,6 +182,11 @@ def build_team_model(
     motions = tuple(motions)
     if len(motions) < 2:
         raise ValueError(f"a team game needs at least 2 robots, got {len(motions)}")
+    if not len(start_poses) == len(goal_nodes) == len(motions):
+        raise ValueError(
+            f"{len(motions)} robots need one start pose and one goal node each, "
+            f"got {len(start_poses)} start poses and {len(goal_nodes)} goal nodes"
+        )
     pose_counts = tuple(m.num_poses for m in motions)
     action_counts = tuple(m.num_actions for m in motions)
     next_states = np.zeros((1, 1, 1), dtype=np.int64)

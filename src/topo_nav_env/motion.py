@@ -120,9 +120,7 @@ def oriented(
     forward_prob = _check_probability("forward_prob", forward_prob)
     total = turn_prob + turn_stay_prob + turn_back_prob
     if abs(total - 1.0) > 1e-9:
-        raise ValueError(
-            f"turn_prob + turn_stay_prob + turn_back_prob must be 1, got {total!r}"
-        )
+        raise ValueError(f"turn_prob + turn_stay_prob + turn_back_prob must be 1, got {total!r}")
     _require_compass_labels(world, "oriented")
     rows = []
     for node in range(world.num_nodes):

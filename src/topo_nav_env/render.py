@@ -87,7 +87,7 @@ def rgb_frame(
                 t = np.linspace(0, 1, 2 * CELL * world.num_nodes)[:, None]
                 r, c = np.round(a + t * (b - a)).astype(int).T
                 image[r, c] = 150
-    for node, (r, c) in enumerate(boxes):
+    for r, c in boxes:
         image[r + 1 : r + CELL - 1, c + 1 : c + CELL - 1] = _FREE
     for robot, goal in enumerate(goals):
         r, c = boxes[goal]

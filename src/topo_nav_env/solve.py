@@ -47,12 +47,22 @@ def evaluate_policy(
     """
     policy = np.asarray(policy)
     if policy.shape == (model.num_states,):
+        if not np.issubdtype(policy.dtype, np.integer):
+            raise TypeError(
+                f"a deterministic policy needs integer joint actions, got {policy.dtype}"
+            )
+        bad = (policy < 0) | (policy >= model.num_joint_actions)
+        if bad.any():
+            s = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"joint action {policy[s]} of state {s} is outside 0..{model.num_joint_actions - 1}"
+            )
         probs = np.zeros((model.num_states, model.num_joint_actions))
         probs[np.arange(model.num_states), policy] = 1.0
     elif policy.shape == (model.num_states, model.num_joint_actions):
         probs = policy.astype(float)
-        if not np.allclose(probs.sum(axis=1), 1.0):
-            raise ValueError("policy rows must sum to 1")
+        if (probs < 0).any() or not np.allclose(probs.sum(axis=1), 1.0):
+            raise ValueError("policy rows must be probabilities summing to 1")
     else:
         raise ValueError(
             f"policy must have shape ({model.num_states},) or "

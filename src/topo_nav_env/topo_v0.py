@@ -102,8 +102,12 @@ class raw_env(TeamNavEnv):
             headings = self.start_headings or ("N",) * len(start_nodes)
             motion = MOTIONS["oriented"](topology)
             lettered = TopologicalMap(
-                topology.edges, topology.names, topology.cells, topology.shape,
-                dict(enumerate(start_nodes)), dict(enumerate(goals)),
+                topology.edges,
+                topology.names,
+                topology.cells,
+                topology.shape,
+                dict(enumerate(start_nodes)),
+                dict(enumerate(goals)),
             )
             poses = start_poses(lettered, headings)
         else:

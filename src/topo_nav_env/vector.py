@@ -33,7 +33,8 @@ class VectorTeamEnv:
         self._initial_cdf = np.cumsum(model.initial)
         self._initial_cdf[-1] = 1.0
         self.np_random, _ = seeding.np_random(seed)
-        self.states = np.zeros(self.num_envs, dtype=np.int64)
+        # copies start from the initial distribution (not from joint state 0) even before reset()
+        self.states = self._initial_states(self.num_envs)
         self.cycles = np.zeros(self.num_envs, dtype=np.int64)
 
     def _initial_states(self, count: int) -> np.ndarray:
