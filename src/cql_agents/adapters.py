@@ -24,7 +24,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 from pettingzoo import AECEnv, ParallelEnv
-from pettingzoo.utils.conversions import aec_to_parallel
+from pettingzoo.utils import BaseParallelWrapper
+from pettingzoo.utils.conversions import aec_to_parallel, aec_to_parallel_wrapper
 
 MAX_DENSE_STATES = 10_000_000
 
@@ -109,6 +110,27 @@ def _hashable(value) -> Any:
     return value
 
 
+def _encode(key) -> Any:
+    """A `_hashable` value as JSON: tuples and bytes tagged, numpy scalars as Python ones."""
+    if isinstance(key, tuple):
+        return {"t": [_encode(v) for v in key]}
+    if isinstance(key, bytes):
+        return {"b": key.hex()}
+    if isinstance(key, np.generic):
+        return key.item()
+    if key is None or isinstance(key, bool | int | float | str):
+        return key
+    raise TypeError(f"cannot save a state key part of type {type(key).__name__}")
+
+
+def _decode(value) -> Any:
+    if isinstance(value, dict):
+        if "t" in value:
+            return tuple(_decode(v) for v in value["t"])
+        return bytes.fromhex(value["b"])
+    return value
+
+
 def _observation_part(obs):
     return obs["observation"] if isinstance(obs, dict) and "observation" in obs else obs
 
@@ -131,16 +153,28 @@ class EnvAdapter:
         self.num_joint_actions = int(np.prod(self.action_counts))
         self.state_fn = state_fn
         self.model = getattr(self.env, "model", None)
-        self._model_keyed = state_fn is None and hasattr(self.env, "joint_state")
+        # only the raw env: a wrapper (e.g. the belief wrapper) changes what the robots observe
+        self._model_keyed = (
+            state_fn is None
+            and self.model is not None
+            and self.env is self.env.unwrapped
+            and hasattr(self.env, "joint_state")
+        )
         self.keyed_by = "state_fn" if state_fn else self._choose_key_source()
         self._key = self._make_key()
+        self._absent: _HashedKey | None = None  # states with agents gone (dense keys only)
 
     # ------------------------------------------------------------------ state keys
     def _implements_state(self) -> bool:
-        try:
-            return type(self.env.unwrapped).state is not ParallelEnv.state
-        except AttributeError:
-            return False
+        """Whether some layer of the env defines `state()` (pass-through wrappers do not count)."""
+        env = self.env
+        while isinstance(env, BaseParallelWrapper) and type(env).state is BaseParallelWrapper.state:
+            env = env.env
+        # an AEC env seen through `aec_to_parallel` unwraps to the AEC env, whose base `state`
+        # raises NotImplementedError just like ParallelEnv's
+        if isinstance(env, aec_to_parallel_wrapper):
+            env = env.aec_env.unwrapped
+        return type(env).state is not ParallelEnv.state and type(env).state is not AECEnv.state
 
     def _choose_key_source(self) -> str:
         if self._model_keyed:
@@ -151,7 +185,8 @@ class EnvAdapter:
         if self.keyed_by == "model":
             return _DenseKey(np.zeros(self.model.num_robots), np.array(self.model.pose_counts))
         if self.keyed_by == "state":
-            dense = _integer_values(self.env.state_space)
+            space = getattr(self.env, "state_space", None)
+            dense = _integer_values(space) if space is not None else None
         elif self.keyed_by == "observations":
             parts = [_integer_values(self.env.observation_space(a)) for a in self.agents]
             dense = None
@@ -188,13 +223,30 @@ class EnvAdapter:
             return self._key(_observation_part(observations[agent]))
         if self.keyed_by != "observations":
             return self.state_key()
-        missing = [a for a in self.agents if a not in observations]
-        if missing:
-            raise ValueError(f"observations lack {missing}: the state key needs every agent's")
+        if len(observations) < len(self.agents):
+            return self._key_with_absent_agents(observations)
         values = [_observation_part(observations[a]) for a in self.agents]
         if isinstance(self._key, _DenseKey):
             return self._key(np.concatenate([np.ravel(v) for v in values]))
         return self._key(values)
+
+    def _key_with_absent_agents(self, observations: dict) -> int:
+        """Agents that left early have no observation: such states are numbered apart.
+
+        A dense key cannot say "absent", so these states are hashed (None for an absent agent)
+        and numbered after the dense range; with hashed keys None simply stands in for the
+        absent agent's observation.
+        """
+        if not observations:
+            raise ValueError("observations are empty: the state key needs some agent's")
+        values = [
+            _observation_part(observations[a]) if a in observations else None for a in self.agents
+        ]
+        if not isinstance(self._key, _DenseKey):
+            return self._key(values)
+        if self._absent is None:
+            self._absent = _HashedKey()
+        return self._key.size + self._absent(values)
 
     # ------------------------------------------------------------------ actions and masks
     def joint_index(self, actions: dict) -> int:
@@ -219,6 +271,23 @@ class EnvAdapter:
         if "action_mask" in info:
             return np.asarray(info["action_mask"], dtype=bool)
         return None
+
+    def key_tables(self) -> dict:
+        """The numbering of hashed state keys (JSON-ready), so a saved model keeps it."""
+        out = {}
+        for name, table in (("hashed", self._key), ("absent", self._absent)):
+            if isinstance(table, _HashedKey) and table.index:
+                out[name] = [_encode(key) for key in table.index]  # in index order
+        return out
+
+    def load_key_tables(self, tables: dict) -> None:
+        for name, keys in tables.items():
+            table = _HashedKey()
+            table.index = {_decode(key): i for i, key in enumerate(keys)}
+            if name == "hashed" and isinstance(self._key, _HashedKey):
+                self._key = table
+            elif name == "absent":
+                self._absent = table
 
     def signature(self) -> dict:
         """What a saved model must match: agents and spaces."""

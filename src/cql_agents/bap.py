@@ -34,9 +34,18 @@ def best_response(
     ``EP(b) = #{a in sample : row[rest[a] + b * stride] >= threshold}``; ties broken uniformly.
     """
     others = [rest[a] for a in sample]
-    scores = [sum(row[r + b * stride] >= threshold for r in others) for b in allowed]
-    top = max(scores)
-    best = [b for b, score in zip(allowed, scores, strict=True) if score == top]
+    best: list[int] = []
+    top = -1
+    for b in allowed:
+        offset = b * stride
+        score = 0
+        for r in others:
+            if row[r + offset] >= threshold:
+                score += 1
+        if score > top:
+            top, best = score, [b]
+        elif score == top:
+            best.append(b)
     return best[0] if len(best) == 1 else best[int(uniform() * len(best))]
 
 
@@ -51,18 +60,30 @@ def biased_play(
     allowed: Sequence[int],
     uniform: Callable[[], float],
 ) -> int:
-    """One BAP decision of robot k in a state (see docs/algorithm.md, steps 1-5)."""
+    """One BAP decision of robot k in a state (see docs/algorithm.md, steps 1-5).
+
+    The K-sample is `sample_without_replacement` inlined (the same draws in the same order).
+    """
     threshold = max(row) - epsilon
-    positions = sample_without_replacement(len(history), k, uniform)
+    length = len(history)
+    positions = list(range(length))
+    for i in range(k):
+        j = i + int(uniform() * (length - i))
+        positions[i], positions[j] = positions[j], positions[i]
+    del positions[k:]
     sample = [history[p] for p in positions]
     # (ii) some sampled joint action is epsilon-optimal; take the most recent one
     recent, recent_position = -1, -1
     for p, a in zip(positions, sample, strict=True):
-        if row[a] >= threshold and p > recent_position:
+        if p > recent_position and row[a] >= threshold:
             recent, recent_position = a, p
     if recent >= 0:
         # (i) every sample agrees on the others' part b, and (b_k, b) is optimal for some b_k
         others = rest[sample[0]]
-        if all(rest[a] == others for a in sample) and own[recent] in allowed:
-            return own[recent]
+        for a in sample:
+            if rest[a] != others:
+                break
+        else:
+            if own[recent] in allowed:
+                return own[recent]
     return best_response(row, threshold, sample, rest, stride, allowed, uniform)

@@ -97,7 +97,8 @@ class TabularLearner:
     # ------------------------------------------------------------------ acting
     def act(self, s: int, allowed: list[int] | None = None, explore: bool = True) -> int:
         """Own action in state `s` (an index into this robot's Discrete space)."""
-        allowed = allowed if allowed is not None else range(self.num_own)
+        if allowed is None:
+            allowed = range(self.num_own)
         if explore and self.stream() < self.explore(self.n_s[s]):
             self.explored = True
             return self._boltzmann(s, allowed)
@@ -135,7 +136,8 @@ class TabularLearner:
         self.n_s[s] += 1
         row = self.q[s]
         target = reward if terminated else reward + self.gamma * max(self.q[s2])
-        row[c] += self._rate(counts[c], target - row[c]) * (target - row[c])
+        delta = target - row[c]
+        row[c] += self._rate(counts[c], delta) * delta
 
     def _rate(self, n: int, delta: float) -> float:
         return self.step_size(n)
@@ -173,6 +175,31 @@ class CoordinatedQLearner(TabularLearner):
                 self._global_min, self._at_global_min = 0, 0
             self._at_global_min += added * self.width
 
+    def act(self, s: int, allowed: list[int] | None = None, explore: bool = True) -> int:
+        # `TabularLearner.act` with `_exploit` inlined (the hot path; the same draws)
+        if allowed is None:
+            allowed = range(self.num_own)
+        if explore and self.stream() < self.explore(self.n_s[s]):
+            self.explored = True
+            return self._boltzmann(s, allowed)
+        self.explored = False
+        history = self.history[s]
+        if len(history) < self.k:
+            return self._exploit(s, allowed, explore)
+        eps = self.epsilon
+        n = min(self.n_sa[s]) if eps.scope == "state" else self._global_min
+        return biased_play(
+            self.q[s],
+            eps(n),
+            history,
+            self.k,
+            self.own,
+            self.rest,
+            self.stride,
+            allowed,
+            self.stream,
+        )
+
     def _exploit(self, s: int, allowed, explore: bool) -> int:
         history = self.history[s]
         if len(history) < self.k:
@@ -195,7 +222,14 @@ class CoordinatedQLearner(TabularLearner):
                 flat[s * self.width + joint] += 1
                 self._global_min = min(flat)
                 self._at_global_min = flat.count(self._global_min)
-        super().observe(s, joint, reward, s2, terminated)
+        # `TabularLearner.observe` inlined (joint table: the column is the joint action)
+        counts = self.n_sa[s]
+        counts[joint] += 1
+        self.n_s[s] += 1
+        row = self.q[s]
+        target = reward if terminated else reward + self.gamma * max(self.q[s2])
+        delta = target - row[joint]
+        row[joint] += self._rate(counts[joint], delta) * delta
         self.history[s].append(joint)
 
     def tables(self) -> dict[str, np.ndarray]:

@@ -37,9 +37,9 @@ class PowerDecay:
     name: str = "schedule"
 
     def __post_init__(self) -> None:
-        _positive(f"{self.name} start", self.start, allow_zero=True)
-        _positive(f"{self.name} scale", self.scale)
-        _positive(f"{self.name} power", self.power, allow_zero=True)
+        _positive(f"{self.name}_start", self.start, allow_zero=True)
+        _positive(f"{self.name}_scale", self.scale)
+        _positive(f"{self.name}_power", self.power, allow_zero=True)
 
     def __call__(self, n: int) -> float:
         return self.start * (1.0 + n / self.scale) ** -self.power

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ from cql_agents.schedules import Epsilon, PowerDecay, StepSize
 from cql_agents.streams import UniformStream
 
 BACKENDS = ("python", "numba")
+_ABSENT = object()  # marks an agent without an observation
 
 
 class TabularTeam:
@@ -97,9 +99,13 @@ class TabularTeam:
             **self._extra_hyperparameters(),
         }
         self.step_size = StepSize(omega, alpha)
+        self.explore = PowerDecay(explore_start, explore_scale, explore_power, "explore")
         if explore_start > 1:
             raise ValueError(f"explore_start is a probability, must be <= 1, got {explore_start}")
-        self.explore = PowerDecay(explore_start, explore_scale, explore_power, "explore")
+        if isinstance(temperature_start, int | float) and temperature_start <= 0:
+            raise ValueError(
+                f"temperature_start must be > 0 (a Boltzmann temperature), got {temperature_start!r}"
+            )
         self.temperature = PowerDecay(
             temperature_start, temperature_scale, temperature_power, "temperature"
         )
@@ -157,23 +163,74 @@ class TabularTeam:
             raise ValueError(f"the action mask of {agent} allows no action")
         return allowed
 
-    def _decide(self, key: int, observations: dict, infos: dict | None, explore: bool) -> dict:
-        agents = [a for a in self.adapter.agents if a in observations]
+    def _decide(
+        self,
+        key: int,
+        observations: dict,
+        infos: dict | None,
+        explore: bool,
+        live: list[str] | None = None,
+    ) -> dict:
+        """Actions of the agents in `observations` (and in `live`, the env's agents, if given:
+        a ParallelEnv's step may return the last observation of an agent that just left)."""
         starts = self.adapter.action_starts
+        if live is not None and len(live) < len(observations):
+            observations = {a: o for a, o in observations.items() if a in live}
         if self.central:
-            joint = self.learners[0].act(key, None, explore)
+            joint = self.learners[0].act(key, self._joint_allowed(observations, infos), explore)
             own = self.adapter.own_actions(joint)
-            return {a: own[i] + starts[i] for i, a in enumerate(self.adapter.agents) if a in agents}
+            return {
+                a: own[i] + starts[i]
+                for i, a in enumerate(self.adapter.agents)
+                if a in observations
+            }
         actions = {}
-        for k, agent in enumerate(self.adapter.agents):
-            if agent in observations:
+        for agent, learner, start in zip(self.adapter.agents, self.learners, starts, strict=True):
+            obs = observations.get(agent, _ABSENT)
+            if obs is _ABSENT:
+                continue
+            # inlined `_allowed` for the common case of no mask (the hot path of `learn`)
+            info = infos.get(agent) if infos else None
+            if isinstance(obs, dict) or (info and "action_mask" in info):
                 allowed = self._allowed(agent, observations, infos)
-                actions[agent] = self.learners[k].act(key, allowed, explore) + starts[k]
+            else:
+                allowed = None
+            actions[agent] = learner.act(key, allowed, explore) + start
         return actions
+
+    def _joint_allowed(self, observations: dict, infos: dict | None) -> list[int] | None:
+        """CentralQ's allowed joint actions: the product of the agents' masks (None: all)."""
+        if not infos and not any(isinstance(obs, dict) for obs in observations.values()):
+            return None
+        per_agent = [
+            self._allowed(agent, observations, infos) if agent in observations else None
+            for agent in self.adapter.agents
+        ]
+        if all(allowed is None for allowed in per_agent):
+            return None
+        return [
+            joint
+            for joint in range(self.adapter.num_joint_actions)
+            if all(
+                allowed is None or own in allowed
+                for allowed, own in zip(per_agent, self.adapter.own_actions(joint), strict=True)
+            )
+        ]
+
+    def _observed_key(self, observations: dict) -> int:
+        """State key of `observations` for the custom loop (`act`/`observe`).
+
+        Model-keyed envs are keyed by their observations (the joint pose) rather than by the
+        adapter's env, so a loop may step another instance of the same world. Envs keyed by
+        ``env.state()`` or a `state_fn` are read from the env the team was built with.
+        """
+        if self.adapter.keyed_by == "model":
+            return self.adapter.key_of_observations(observations)
+        return self.adapter.state_key(observations)
 
     def act(self, observations: dict, infos: dict | None = None) -> dict[str, int]:
         """Actions for a training step (exploration on); pair each call with `observe`."""
-        self._last_key = self._key(self.adapter.state_key(observations))
+        self._last_key = self._key(self._observed_key(observations))
         return self._decide(self._last_key, observations, infos, explore=True)
 
     def observe(
@@ -188,19 +245,21 @@ class TabularTeam:
         """Learn from one transition (truncation bootstraps, termination does not)."""
         key = self._last_key
         if key is None:
-            key = self._key(self.adapter.state_key(observations))
-        next_key = self._key(self.adapter.state_key(next_observations))
-        joint = self.adapter.joint_index(actions)
+            key = self._key(self._observed_key(observations))
+        next_key = self._key(self._observed_key(next_observations))
+        self._update(key, self.adapter.joint_index(actions), rewards, next_key, terminations)
+        self._last_key = None
+
+    def _update(self, key: int, joint: int, rewards: dict, next_key: int, terminations: dict):
         if self.central:
             reward = next(iter(rewards.values()))
             self.learners[0].observe(key, joint, reward, next_key, any(terminations.values()))
         else:
-            for k, agent in enumerate(self.adapter.agents):
+            for agent, learner in zip(self.adapter.agents, self.learners, strict=True):
                 if agent in rewards:
-                    self.learners[k].observe(
+                    learner.observe(
                         key, joint, rewards[agent], next_key, bool(terminations.get(agent))
                     )
-        self._last_key = None
 
     def predict(
         self, observations: dict, deterministic: bool = True, state: Any = None
@@ -261,23 +320,31 @@ class TabularTeam:
         stats, start, tick = IntervalStats(), time.perf_counter(), time.perf_counter()
         progress = _Progress(total_timesteps) if progress_bar else None
         optimal = self._optimal
+        learners, num_learners = self.learners, len(self.learners)
+        state_key, ensure, decide, update = adapter.state_key, self._key, self._decide, self._update
+        joint_index = adapter.joint_index
         for _ in range(total_timesteps):
-            key = self._last_key = self._key(adapter.state_key(observations))
-            actions = self._decide(key, observations, infos, explore=True)
-            for learner in self.learners:
-                stats.decisions += 1
-                stats.coordinated += not learner.explored
+            key = self._last_key = ensure(state_key(observations))
+            actions = decide(key, observations, infos, True, env.agents)
+            stats.decisions += num_learners
+            for learner in learners:
+                if not learner.explored:
+                    stats.coordinated += 1
             next_observations, rewards, terminations, truncations, infos = env.step(actions)
-            if optimal is not None:
-                stats.optimal += bool(optimal[key, adapter.joint_index(actions)])
-            self.observe(
-                observations, actions, rewards, next_observations, terminations, truncations
-            )
+            joint = joint_index(actions)
+            if optimal is not None and optimal[key, joint]:
+                stats.optimal += 1
+            # `observe`, with the keys of the env being stepped
+            update(key, joint, rewards, ensure(state_key(next_observations)), terminations)
+            self._last_key = None
             reward = next(iter(rewards.values()))
             self._episode_return += reward
             self._cumulative += reward
             stats.steps += 1
-            stats.collisions += any(info.get("collision", False) for info in infos.values())
+            for info in infos.values():
+                if info.get("collision", False):
+                    stats.collisions += 1
+                    break
             observations = next_observations
             self.num_timesteps += 1
             if not env.agents:
@@ -322,6 +389,7 @@ class TabularTeam:
             "streams": [learner.stream.get_state() for learner in self.learners],
             "predict_streams": [stream.get_state() for stream in self._predict_streams],
             "logger": self.logger.records,
+            "state_keys": self.adapter.key_tables(),
         }
         arrays = {"meta": np.array(json.dumps(meta, default=_json_default))}
         for k, learner in enumerate(self.learners):
@@ -337,7 +405,16 @@ class TabularTeam:
             with np.load(path, allow_pickle=False) as data:
                 meta = json.loads(str(data["meta"]))
                 arrays = {name: data[name] for name in data.files if name != "meta"}
-        except (OSError, ValueError, KeyError, json.JSONDecodeError) as error:
+            if not isinstance(meta, dict) or not {"hyperparameters", "signature"} <= meta.keys():
+                raise ValueError("its metadata lacks hyperparameters or signature")
+        except (
+            OSError,
+            EOFError,
+            ValueError,
+            KeyError,
+            zipfile.BadZipFile,
+            json.JSONDecodeError,
+        ) as error:
             raise ValueError(f"{path} is not a saved topo-nav model: {error}") from None
         if meta.get("class") != cls.__name__:
             raise ValueError(f"{path} holds a {meta.get('class')} model, not a {cls.__name__}")
@@ -357,6 +434,7 @@ class TabularTeam:
             )
             learner.stream.set_state(meta["streams"][k])
             team._predict_streams[k].set_state(meta["predict_streams"][k])
+        team.adapter.load_key_tables(meta.get("state_keys", {}))
         team.num_timesteps = meta["num_timesteps"]
         team.logger.records = meta["logger"]
         return team
