@@ -1,0 +1,275 @@
+"""Names the CLI and the sweeps understand: worlds (env factories) and algorithms (trainers).
+
+Worlds: ``grid-2x2``, ``grid-3x3``, ``maze``, ``maze-belief`` (the maze through
+`topo_nav_env.wrappers.BeliefStateWrapper`, acting on the most likely joint pose) and ``topo``
+(any map: the run option ``map`` names an ASCII map file or a JSON adjacency file).
+
+Algorithms: the tabular learners of `cql_agents.team.ALGORITHMS` and the Stable-Baselines3
+baselines ``ppo-shared``, ``dqn-shared``, ``ppo-central``, ``dqn-central`` (the ``[sb3]`` extra).
+
+Options of a run (``RunSpec.options``, ``--set key=value`` on the command line) are split here:
+`ENV_OPTIONS` go to the env factory, `RUN_OPTIONS` to the run machinery, anything else is a
+hyperparameter of the algorithm.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ENV_OPTIONS = ("map", "sensor_noise", "max_cycles")
+RUN_OPTIONS = (
+    "backend",
+    "log_interval",
+    "eval_interval",
+    "eval_episodes",
+    "final_episodes",
+)
+
+
+class UnknownName(ValueError):
+    """An env or algorithm name that is not registered (a one-line message)."""
+
+
+# ---------------------------------------------------------------------- worlds
+@dataclass(frozen=True)
+class EnvEntry:
+    name: str
+    description: str
+    build: Callable[..., Any]  # build(options: dict, **env_kwargs) -> ParallelEnv
+    needs_map: bool = False
+
+
+def _grid(size: int) -> Callable[..., Any]:
+    def build(options: dict, **kwargs):
+        from topo_nav_env import grid_v0
+
+        return grid_v0.parallel_env(size=size, **_common(options), **kwargs)
+
+    return build
+
+
+def _common(options: dict) -> dict:
+    return {"max_cycles": int(options["max_cycles"])} if "max_cycles" in options else {}
+
+
+def _maze(options: dict, **kwargs):
+    from topo_nav_env import maze_v0
+
+    return maze_v0.parallel_env(**_common(options), **kwargs)
+
+
+def _maze_belief(options: dict, **kwargs):
+    from topo_nav_env import maze_v0
+
+    try:
+        from topo_nav_env.wrappers import BeliefStateWrapper
+    except ImportError as error:
+        raise ValueError(
+            f"maze-belief needs topo_nav_env.wrappers.BeliefStateWrapper: {error}"
+        ) from None
+    noise = float(options.get("sensor_noise", 0.1))
+    base = maze_v0.parallel_env(**_common(options), **kwargs)
+    return BeliefStateWrapper(base, sensor_noise=noise, output="mls")
+
+
+def _topo(options: dict, **kwargs):
+    from topo_nav_env import topo_v0
+
+    if "map" not in options:
+        raise ValueError("env topo needs a map: --map FILE (an ASCII map or a JSON adjacency file)")
+    return topo_v0.parallel_env(**load_map(str(options["map"])), **_common(options), **kwargs)
+
+
+@functools.lru_cache(maxsize=32)
+def _read_map(path: str) -> str:
+    try:
+        return Path(path).read_text()
+    except OSError as error:
+        raise ValueError(f"cannot read map file {path}: {error.strerror or error}") from None
+
+
+def load_map(path: str) -> dict:
+    """`topo_v0.parallel_env` keyword arguments from a map file.
+
+    A ``.json`` file (or any file whose text starts with ``{``) is either an adjacency dict
+    ``{"node": ["neighbour", ...]}`` or ``{"adjacency": {...}, "starts": [...], "goals": [...],
+    "motion": ..., "success_prob": ...}``; anything else is an ASCII map with lettered starts
+    (A, B, ...) and goals (a, b, ...).
+    """
+    text = _read_map(path)
+    if not (path.endswith(".json") or text.lstrip().startswith("{")):
+        return {"world_map": text}
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"map file {path} is not valid JSON: {error}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"map file {path}: expected a JSON object, got {type(data).__name__}")
+    if "adjacency" not in data:
+        data = {"adjacency": data}
+    known = {"adjacency", "starts", "goals", "motion", "success_prob"}
+    extra = set(data) - known
+    if extra:
+        raise ValueError(f"map file {path}: unknown keys {sorted(extra)} (known: {sorted(known)})")
+    kwargs: dict[str, Any] = {"world_map": data["adjacency"]}
+    for key in ("starts", "goals"):
+        if key in data:
+            kwargs[key] = [tuple(x) if isinstance(x, list) else x for x in data[key]]
+    for key in ("motion", "success_prob"):
+        if key in data:
+            kwargs[key] = data[key]
+    return kwargs
+
+
+ENVS: dict[str, EnvEntry] = {
+    "grid-2x2": EnvEntry("grid-2x2", "two robots swap corners of a 2x2 grid (Fig. 4)", _grid(2)),
+    "grid-3x3": EnvEntry("grid-3x3", "two robots swap corners of a 3x3 grid (Fig. 5)", _grid(3)),
+    "maze": EnvEntry("maze", "the oriented maze of Fig. 6, full observability", _maze),
+    "maze-belief": EnvEntry(
+        "maze-belief", "the maze with noisy sensing and a Bayes filter (Fig. 7)", _maze_belief
+    ),
+    "topo": EnvEntry("topo", "any topological map (--map FILE)", _topo, needs_map=True),
+}
+
+
+def env_entry(name: str) -> EnvEntry:
+    if name not in ENVS:
+        raise UnknownName(f"unknown env {name!r}; choose from {', '.join(ENVS)}")
+    return ENVS[name]
+
+
+def split_options(options: dict) -> tuple[dict, dict, dict]:
+    """(env options, run options, hyperparameters)."""
+    env = {k: v for k, v in options.items() if k in ENV_OPTIONS}
+    run = {k: v for k, v in options.items() if k in RUN_OPTIONS}
+    hyper = {k: v for k, v in options.items() if k not in ENV_OPTIONS and k not in RUN_OPTIONS}
+    return env, run, hyper
+
+
+def make_env_fn(name: str, env_options: dict | None = None, **env_kwargs) -> Callable[[], Any]:
+    """A zero-argument factory of fresh copies of world `name`."""
+    entry = env_entry(name)
+    options = dict(env_options or {})
+    return functools.partial(entry.build, options, **env_kwargs)
+
+
+def base_model(env: Any):
+    """The exact team model under any wrappers, or None."""
+    return getattr(getattr(env, "unwrapped", env), "model", None)
+
+
+_VALUES: dict[int, tuple[Any, float]] = {}
+
+
+def _optimal_value(model) -> float:
+    cached = _VALUES.get(id(model))
+    if cached is None or cached[0] is not model:
+        from topo_nav_env.solve import value_iteration
+
+        q = value_iteration(model)
+        cached = _VALUES[id(model)] = (model, float(q[model.start_state].max()))
+    return cached[1]
+
+
+def optimal_value(env: Any) -> float | None:
+    """V*(start) of the env's exact model (value iteration, cached per model), or None."""
+    model = base_model(env)
+    if model is None:
+        return None
+    return _optimal_value(model)
+
+
+# ---------------------------------------------------------------------- algorithms
+@dataclass(frozen=True)
+class AlgoEntry:
+    name: str
+    family: str  # "tabular" or "sb3"
+    description: str
+
+
+def _tabular_entries() -> dict[str, AlgoEntry]:
+    from cql_agents.team import ALGORITHMS
+
+    return {
+        name: AlgoEntry(name, "tabular", (cls.__doc__ or name).strip().splitlines()[0])
+        for name, cls in ALGORITHMS.items()
+    }
+
+
+SB3_ALGOS = {
+    "ppo-shared": ("PPO", "shared"),
+    "dqn-shared": ("DQN", "shared"),
+    "ppo-central": ("PPO", "central"),
+    "dqn-central": ("DQN", "central"),
+}
+
+ALGOS: dict[str, AlgoEntry] = {
+    **_tabular_entries(),
+    **{
+        name: AlgoEntry(
+            name,
+            "sb3",
+            f"Stable-Baselines3 {algo}, {mode} ({'one network shared by the robots' if mode == 'shared' else 'one controller over the joint action'})",
+        )
+        for name, (algo, mode) in SB3_ALGOS.items()
+    },
+}
+
+
+def algo_entry(name: str) -> AlgoEntry:
+    if name not in ALGOS:
+        raise UnknownName(f"unknown algo {name!r}; choose from {', '.join(ALGOS)}")
+    return ALGOS[name]
+
+
+def tabular_class(name: str):
+    from cql_agents.team import ALGORITHMS
+
+    return ALGORITHMS[name]
+
+
+def _sb3():
+    try:
+        import cql_agents.sb3 as sb3
+    except ImportError as error:
+        raise ValueError(
+            f"the SB3 baselines need the [sb3] extra (stable-baselines3, torch): {error}"
+        ) from None
+    return sb3
+
+
+def train_sb3(name: str, env_fn: Callable[[], Any], steps: int, seed: int, hyper: dict):
+    """Train SB3 baseline `name`; `hyper` keys n_envs / net_arch / anything else (algo kwargs)."""
+    algo, mode = SB3_ALGOS[name]
+    sb3 = _sb3()
+    hyper = dict(hyper)
+    kwargs: dict[str, Any] = {}
+    for key in ("n_envs", "torch_threads"):
+        if key in hyper:
+            kwargs[key] = hyper.pop(key)
+    if "net_arch" in hyper:
+        kwargs["policy_kwargs"] = {"net_arch": hyper.pop("net_arch")}
+    if hyper:
+        kwargs["algo_kwargs"] = hyper
+    return sb3.train_sb3(
+        env_fn, algo=algo, mode=mode, total_timesteps=int(steps), seed=int(seed), **kwargs
+    )
+
+
+def load_sb3(path: Path, env_fn: Callable[[], Any]):
+    return _sb3().SB3Policy.load(path, env_fn)
+
+
+def sb3_hyperparameters(name: str, hyper: dict) -> dict:
+    algo, mode = SB3_ALGOS[name]
+    try:
+        defaults = dict(_sb3().DEFAULT_ALGO_KWARGS.get(algo, {}))
+        policy = dict(_sb3().DEFAULT_POLICY_KWARGS)
+    except (ValueError, AttributeError):
+        defaults, policy = {}, {}
+    return {"algo": algo, "mode": mode, "algo_kwargs": defaults, "policy_kwargs": policy, **hyper}

@@ -1,0 +1,415 @@
+"""``topo-nav``: the command line over `cql_agents.bench` (parsing and printing only).
+
+    topo-nav envs
+    topo-nav train --env grid-3x3 --algo cql --steps 100000 --seed 0 --out runs/x
+    topo-nav eval runs/x [--episodes N]
+    topo-nav render --env maze [--run RUN] [--gif PATH | --png PATH]
+    topo-nav bench paper|compare [--seeds N] [--steps N] [--env NAME] [--out DIR]
+    topo-nav plot OUT
+
+Expected failures (bad flags, unknown names, unwritable or missing directories) end with one
+line on stderr and a non-zero exit status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+PROG = "topo-nav"
+
+
+class CLIError(Exception):
+    """A user error reported as one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, not usage + message
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text.replace("_", ""))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
+def parse_value(text: str) -> Any:
+    """``--set`` values: JSON (numbers, true/false/null, lists), Python's True/False/None, else text."""
+    special = {"True": True, "False": False, "None": None}
+    if text in special:
+        return special[text]
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _assignment(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip().isidentifier():
+        raise argparse.ArgumentTypeError(f"expected key=value, got {text!r}")
+    return key.strip(), parse_value(value)
+
+
+def _add_run_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--set",
+        dest="sets",
+        metavar="KEY=VALUE",
+        type=_assignment,
+        action="append",
+        default=[],
+        help="a hyperparameter or run option (repeatable), e.g. --set omega=0.7",
+    )
+    parser.add_argument("--eval-interval", type=_positive, help="steps between greedy evaluations")
+    parser.add_argument(
+        "--eval-episodes", type=_positive, help="episodes per periodic evaluation (20)"
+    )
+    parser.add_argument(
+        "--final-episodes", type=_positive, help="episodes of the final evaluation (100)"
+    )
+    parser.add_argument("--log-interval", type=_positive, help="steps per metrics row (steps/100)")
+
+
+def _options(args: argparse.Namespace) -> dict:
+    options = dict(args.sets)
+    for name in ("eval_interval", "eval_episodes", "final_episodes", "log_interval"):
+        if getattr(args, name, None) is not None:
+            options[name] = getattr(args, name)
+    if getattr(args, "map", None):
+        options["map"] = str(Path(args.map).resolve())
+    return options
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cql_agents.bench.registry import ALGOS, ENVS
+
+    parser = _Parser(prog=PROG, description="Coordinated multi-robot learning on topological maps.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    sub.add_parser("envs", help="registered worlds with their joint-state and joint-action counts")
+    p = sub.choices["envs"]
+    p.add_argument("--map", help="also describe the topo world on this map file")
+
+    p = sub.add_parser("train", help="train one algorithm on one world")
+    p.add_argument(
+        "--env", required=True, choices=list(ENVS), metavar="ENV", help=f"one of {', '.join(ENVS)}"
+    )
+    p.add_argument(
+        "--algo",
+        default="cql",
+        choices=list(ALGOS),
+        metavar="ALGO",
+        help=f"one of {', '.join(ALGOS)} (default cql)",
+    )
+    p.add_argument("--steps", type=_positive, default=100_000, help="env steps (100000)")
+    p.add_argument("--seed", type=_non_negative, default=0)
+    p.add_argument("--out", help="run directory (default runs/<run id>)")
+    p.add_argument(
+        "--backend", choices=["python", "numba"], default="python", help="tabular learner backend"
+    )
+    p.add_argument("--map", help="map file for --env topo (ASCII map or JSON adjacency)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
+    _add_run_options(p)
+
+    p = sub.add_parser("eval", help="evaluation episodes of a saved run")
+    p.add_argument("run", metavar="RUN", help="a run directory written by train or bench")
+    p.add_argument("--episodes", type=_positive, default=100)
+    p.add_argument("--seed", type=_non_negative, default=0)
+
+    p = sub.add_parser("render", help="an episode as ANSI frames, a GIF or a PNG strip")
+    p.add_argument("--env", choices=list(ENVS), metavar="ENV", help="world (default: the run's)")
+    p.add_argument(
+        "--run", metavar="RUN", help="play this run's policy (default: the Q*-optimal policy)"
+    )
+    p.add_argument("--map", help="map file for --env topo")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--gif", metavar="PATH", help="write an animated GIF")
+    out.add_argument("--png", metavar="PATH", help="write a PNG strip of the frames")
+    p.add_argument("--seed", type=_non_negative, default=0)
+    p.add_argument("--max-steps", type=_positive, default=200)
+
+    p = sub.add_parser("bench", help="the README sweeps: paper (Figs. 4, 5, 7) or compare")
+    p.add_argument(
+        "experiment", choices=["paper", "compare"], metavar="EXPERIMENT", help="paper or compare"
+    )
+    p.add_argument("--seeds", type=_positive, default=10, help="seeds per (world, algo) (10)")
+    p.add_argument("--steps", type=_positive, help="step budget per run (default: per world)")
+    p.add_argument("--env", choices=list(ENVS), metavar="ENV", help="restrict to one world")
+    p.add_argument(
+        "--algo",
+        action="append",
+        metavar="ALGO",
+        help="restrict to these algorithms (repeatable or comma-separated)",
+    )
+    p.add_argument("--out", help="output directory (default runs/<experiment>)")
+    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--workers", type=_positive, help="local processes (default: all cores)")
+    p.add_argument("--address", help="Ray cluster address (--backend ray)")
+    p.add_argument("--learner-backend", choices=["python", "numba"], default="python")
+    p.add_argument("--no-plot", action="store_true", help="skip the PNGs")
+    _add_run_options(p)
+
+    p = sub.add_parser("plot", help="PNGs from a train run or bench output directory")
+    p.add_argument("out", metavar="OUT")
+    p.add_argument("--to", metavar="DIR", help="write the PNGs here (default OUT)")
+    p.add_argument("--prefix", default="", help="prefix of the PNG names")
+    return parser
+
+
+# ---------------------------------------------------------------------- commands
+def cmd_envs(args: argparse.Namespace) -> None:
+    from cql_agents.bench import registry
+
+    print(f"{'env':<12} {'joint states':>12} {'joint actions':>13}  description")
+    for name, entry in registry.ENVS.items():
+        options = {"map": args.map} if name == "topo" and args.map else {}
+        if entry.needs_map and not options:
+            print(f"{name:<12} {'-':>12} {'-':>13}  {entry.description}")
+            continue
+        note = ""
+        try:
+            env = registry.make_env_fn(name, options)()
+        except ValueError as error:
+            if name != "maze-belief":
+                raise
+            env, note = registry.make_env_fn("maze")(), f" [unavailable: {error}]"
+        model = registry.base_model(env)
+        states = f"{model.num_states:,}" if model is not None else "?"
+        actions = f"{model.num_joint_actions:,}" if model is not None else "?"
+        print(f"{name:<12} {states:>12} {actions:>13}  {entry.description}{note}")
+
+
+def _describe(summary: dict) -> list[str]:
+    final = summary["final_evaluation"]
+    v_star = summary.get("optimal_value")
+    ratio = f" / V* {v_star:.3f} ({final['return_ratio']:.3f})" if v_star else ""
+    steps = summary["steps_to_coordination"]
+    if steps is None:
+        coordination = "not coordinated within the budget"
+    elif summary.get("coordination_checked") == "final":
+        coordination = f"coordinated by step {steps:,} (checked at the end only)"
+    else:
+        coordination = f"coordinated at step {steps:,}"
+    return [
+        f"{summary['algo']} on {summary['env']}, seed {summary['seed']}: {summary['steps']:,} steps "
+        f"in {summary['train_time']:.1f} s ({summary['steps_per_second']:,.0f} steps/s)",
+        f"final evaluation ({final['episodes']} episodes): success {final['success_rate']:.1%}, "
+        f"collisions {final['collision_rate']:.1%}, discounted return "
+        f"{final['mean_discounted_return']:.3f}{ratio}",
+        coordination,
+    ]
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from cql_agents.bench import registry
+    from cql_agents.bench.backends import check_writable
+    from cql_agents.bench.runs import RunSpec, train_run
+
+    options = _options(args)
+    if args.backend != "python":
+        options["backend"] = args.backend
+    spec = RunSpec(args.env, args.algo, args.seed, args.steps, options)
+    out = Path(args.out) if args.out else Path("runs") / spec.run_id
+    check_writable(out)
+    tabular = registry.algo_entry(args.algo).family == "tabular"
+    summary = train_run(spec, out, progress_bar=tabular and not args.no_progress)
+    for line in _describe(summary):
+        print(line)
+    print(f"wrote {out}/metrics.csv, summary.json, {summary['model']}")
+
+
+def cmd_eval(args: argparse.Namespace) -> None:
+    from cql_agents.bench import registry
+    from cql_agents.bench.runs import load_run
+    from cql_agents.metrics import evaluate
+
+    summary, policy, env_fn = load_run(args.run)
+    env = env_fn()
+    v_star = registry.optimal_value(env)
+    result = evaluate(policy, env, episodes=args.episodes, seed=args.seed)
+    ratio = (
+        f" = {result.mean_discounted_return / v_star:.3f} V* (V* = {v_star:.3f})" if v_star else ""
+    )
+    print(
+        f"{summary['algo']} on {summary['env']}, seed {summary['seed']}, {summary['steps']:,} steps"
+    )
+    print(
+        f"{result.episodes} episodes: success {result.success_rate:.1%}, collisions "
+        f"{result.collision_rate:.1%}, mean length {result.mean_length:.1f}, discounted return "
+        f"{result.mean_discounted_return:.3f}{ratio}"
+    )
+    print("coordinated" if result.coordinated(v_star) else "not coordinated")
+
+
+class _OptimalPolicy:
+    """Greedy on Q* of the exact model, acting on the true joint state (a reference)."""
+
+    def __init__(self, env) -> None:
+        from topo_nav_env.solve import value_iteration
+
+        self.env = env.unwrapped
+        self.model = self.env.model
+        self.q = value_iteration(self.model)
+
+    def predict(self, observations: dict) -> dict:
+        joint = int(self.q[self.env.joint_state].argmax())
+        actions = self.model.decode_actions(joint)
+        return {
+            a: int(x)
+            for a, x in zip(self.env.possible_agents, actions, strict=True)
+            if a in observations
+        }
+
+
+def cmd_render(args: argparse.Namespace) -> None:
+    from cql_agents.bench import registry
+    from cql_agents.bench.runs import load_run
+
+    mode = "rgb_array" if args.gif or args.png else "ansi"
+    if args.run:
+        summary, policy, env_fn = load_run(args.run, render_mode=mode)
+        if args.env and args.env != summary["env"]:
+            raise CLIError(f"--env {args.env} differs from the run's env {summary['env']}")
+        name, label = summary["env"], f"{summary['algo']} (seed {summary['seed']})"
+        env = env_fn()
+    else:
+        if not args.env:
+            raise CLIError("render needs --env NAME or --run RUN")
+        options = {"map": args.map} if args.map else {}
+        env = registry.make_env_fn(args.env, options, render_mode=mode)()
+        policy, name, label = _OptimalPolicy(env), args.env, "the Q*-optimal policy"
+    base = env.unwrapped
+    observations, _ = env.reset(seed=args.seed)
+    frames, total, steps, collisions = [base.render()], 0.0, 0, 0
+    gamma = base.model.gamma
+    while env.agents and steps < args.max_steps:
+        observations, rewards, _, _, infos = env.step(policy.predict(observations))
+        total += gamma**steps * next(iter(rewards.values()))
+        collisions += any(info.get("collision", False) for info in infos.values())
+        steps += 1
+        frames.append(base.render())
+    summary_line = f"{name}, {label}: {steps} steps, discounted return {total:.3f}, {collisions} collision steps"
+    if mode == "ansi":
+        for k, frame in enumerate(frames):
+            print(f"step {k}\n{frame}")
+        print(summary_line)
+        return
+    from cql_agents import plots
+
+    path = plots.frames_gif(frames, args.gif) if args.gif else plots.frames_png(frames, args.png)
+    print(summary_line)
+    print(f"wrote {path} ({len(frames)} frames)")
+
+
+def _progress(summary: dict, done: int, total: int, skipped: bool) -> None:
+    if skipped:
+        state = "finished earlier, skipped"
+    else:
+        steps = summary["steps_to_coordination"]
+        coordination = "never coordinated" if steps is None else f"coordinated at {steps:,}"
+        state = (
+            f"{coordination}, success {summary['final_evaluation']['success_rate']:.0%}, "
+            f"{summary['wall_time']:.1f} s"
+        )
+    print(f"[{done}/{total}] {summary['run_id']}: {state}", file=sys.stderr, flush=True)
+
+
+def cmd_bench(args: argparse.Namespace) -> None:
+    from cql_agents.bench.experiments import run_experiment
+
+    algos = None
+    if args.algo:
+        algos = [a.strip() for item in args.algo for a in item.split(",") if a.strip()]
+    out = Path(args.out) if args.out else Path("runs") / args.experiment
+    backend_options = {"address": args.address} if args.address else {}
+    if args.address and args.backend != "ray":
+        raise CLIError("--address needs --backend ray")
+    result = run_experiment(
+        args.experiment,
+        out,
+        seeds=args.seeds,
+        steps=args.steps,
+        env=args.env,
+        algos=algos,
+        options=_options(args),
+        backend=args.backend,
+        workers=args.workers,
+        learner_backend=args.learner_backend,
+        progress=_progress,
+        plot=not args.no_plot,
+        **backend_options,
+    )
+    for world, table in result["tables"].items():
+        print(f"\n## {world}\n\n{table}")
+    print(f"\nwrote {out}/{args.experiment}.md")
+    for path in result["figures"]:
+        print(f"wrote {path}")
+
+
+def cmd_plot(args: argparse.Namespace) -> None:
+    from cql_agents import plots
+
+    for path in plots.plot(args.out, args.to, args.prefix):
+        print(f"wrote {path}")
+
+
+COMMANDS = {
+    "envs": cmd_envs,
+    "train": cmd_train,
+    "eval": cmd_eval,
+    "render": cmd_render,
+    "bench": cmd_bench,
+    "plot": cmd_plot,
+}
+
+
+def _one_line(error: BaseException) -> str:
+    text = str(error).strip() or type(error).__name__
+    return " ".join(text.split())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the exit status (0 ok, 1 error, 2 bad usage, 130 interrupted)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:
+        return exit_.code if isinstance(exit_.code, int) else 2
+    from cql_agents.bench.backends import SweepError
+    from cql_agents.bench.registry import UnknownName
+
+    try:
+        COMMANDS[args.command](args)
+    except UnknownName as error:
+        print(f"{PROG}: error: {_one_line(error)}", file=sys.stderr)
+        return 2
+    except (CLIError, ValueError, OSError, SweepError, ImportError, TypeError) as error:
+        print(f"{PROG}: error: {_one_line(error)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

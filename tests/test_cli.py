@@ -1,0 +1,252 @@
+"""The `topo-nav` command line on tiny budgets: every command, resume, worker-independence, errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cql_agents.bench.runs import TIME_COLUMNS, TIME_FIELDS
+from cql_agents.cli import main
+
+TINY = ["--eval-episodes", "5", "--final-episodes", "10"]
+REQUIRED_COLUMNS = {
+    "step",
+    "cumulative_reward",
+    "episode_return",
+    "coordination_probability",
+    "optimal_action_rate",
+    "collisions",
+    "wall_time",
+}
+
+
+def run(capsys, *argv) -> tuple[int, str, str]:
+    code = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("train") / "run"
+    code = main(
+        ["train", "--env", "grid-2x2", "--algo", "cql", "--steps", "2000", "--seed", "0",
+         "--out", str(out), "--no-progress", *TINY]
+    )  # fmt: skip
+    assert code == 0
+    return out
+
+
+def _script() -> str:
+    found = Path(sys.executable).with_name("topo-nav")
+    return str(found) if found.exists() else (shutil.which("topo-nav") or "topo-nav")
+
+
+def test_envs_console_script():
+    result = subprocess.run([_script(), "envs"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    for name in ("grid-2x2", "grid-3x3", "maze", "maze-belief", "topo"):
+        assert name in result.stdout
+    assert "29,584" in result.stdout and "81" in result.stdout
+
+
+def test_envs_in_process(capsys):
+    code, out, _ = run(capsys, "envs")
+    assert code == 0
+    line = next(row for row in out.splitlines() if row.startswith("grid-2x2"))
+    assert line.split()[1:3] == ["16", "16"]
+
+
+def test_train_writes_files_and_columns(trained, capsys):
+    assert {p.name for p in trained.iterdir()} >= {"metrics.csv", "summary.json", "model.npz"}
+    with open(trained / "metrics.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert set(rows[0]) >= REQUIRED_COLUMNS
+    assert int(rows[-1]["step"]) == 2000 and len(rows) == 100
+    summary = json.loads((trained / "summary.json").read_text())
+    for key in ("hyperparameters", "versions", "final_evaluation", "steps_to_coordination",
+                "wall_time", "steps_per_second", "optimal_value"):  # fmt: skip
+        assert key in summary
+    assert summary["hyperparameters"]["k"] == 3 and summary["versions"]["numpy"]
+    assert summary["final_evaluation"]["episodes"] == 10
+
+
+def test_train_set_hyperparameter_and_topo_maps(tmp_path, capsys):
+    ascii_map = tmp_path / "corridor.txt"
+    ascii_map.write_text("#####\n#A.b#\n#B.a#\n#####\n")
+    code, out, err = run(
+        capsys, "train", "--env", "topo", "--map", ascii_map, "--steps", "500", "--out",
+        tmp_path / "a", "--set", "omega=0.7", "--no-progress", *TINY,
+    )  # fmt: skip
+    assert code == 0, err
+    assert json.loads((tmp_path / "a/summary.json").read_text())["hyperparameters"]["omega"] == 0.7
+    graph = tmp_path / "ring.json"
+    ring = {str(k): [str((k + 1) % 6)] for k in range(6)}
+    graph.write_text(json.dumps({"adjacency": ring, "starts": ["0", "3"], "goals": ["3", "0"]}))
+    code, out, err = run(
+        capsys, "train", "--env", "topo", "--map", graph, "--algo", "independent-q", "--steps",
+        "500", "--out", tmp_path / "g", "--no-progress", *TINY,
+    )  # fmt: skip
+    assert code == 0, err
+    assert "independent-q on topo" in out
+
+
+def test_eval(trained, capsys):
+    code, out, err = run(capsys, "eval", trained, "--episodes", "5")
+    assert code == 0, err
+    assert "5 episodes: success" in out and "V*" in out
+
+
+def test_render_ansi_and_png(trained, tmp_path, capsys):
+    code, out, _ = run(capsys, "render", "--env", "grid-2x2")
+    assert code == 0 and out.startswith("step 0\n") and "Q*-optimal" in out
+    png = tmp_path / "strip.png"
+    code, out, err = run(capsys, "render", "--run", trained, "--png", png)
+    assert code == 0, err
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    gif = tmp_path / "maze.gif"
+    code, _, err = run(capsys, "render", "--env", "maze", "--gif", gif, "--max-steps", "5")
+    assert code == 0, err
+    assert gif.read_bytes()[:3] == b"GIF"
+
+
+def _results(out: Path) -> dict:
+    """Every run's metrics and summary, without the time columns and fields."""
+    found = {}
+    for run_dir in sorted(p for p in out.iterdir() if p.is_dir()):
+        with open(run_dir / "metrics.csv") as handle:
+            rows = [
+                {k: v for k, v in r.items() if k not in TIME_COLUMNS}
+                for r in csv.DictReader(handle)
+            ]
+        summary = json.loads((run_dir / "summary.json").read_text())
+        summary = {k: v for k, v in summary.items() if k not in TIME_FIELDS}
+        found[run_dir.name] = (rows, summary)
+    return found
+
+
+BENCH = ["bench", "compare", "--seeds", "2", "--steps", "1000", "--env", "grid-2x2",
+         "--algo", "cql,independent-q", *TINY]  # fmt: skip
+
+
+def test_bench_compare_resume_and_worker_independence(tmp_path, capsys):
+    one, two = tmp_path / "one", tmp_path / "two"
+    code, out, err = run(capsys, *BENCH, "--out", one, "--workers", "1")
+    assert code == 0, err
+    assert "| cql | 1,000 | 2 |" in out and "| independent-q |" in out
+    assert (one / "compare.md").exists() and (one / "curves_grid-2x2.png").exists()
+    runs = sorted(p for p in one.iterdir() if p.is_dir())
+    assert len(runs) == 4
+    stamps = {p.name: (p / "summary.json").stat().st_mtime_ns for p in runs}
+
+    code, out, err = run(capsys, *BENCH, "--out", one, "--workers", "2", "--no-plot")
+    assert code == 0, err
+    assert err.count("finished earlier, skipped") == 4
+    assert stamps == {p.name: (p / "summary.json").stat().st_mtime_ns for p in runs}
+
+    code, _, err = run(capsys, *BENCH, "--out", two, "--workers", "2", "--no-plot")
+    assert code == 0, err
+    assert _results(one) == _results(two)
+
+
+def test_plot_bench_and_train_dirs(trained, tmp_path, capsys):
+    out = tmp_path / "bench"
+    code, _, err = run(
+        capsys, "bench", "paper", "--seeds", "2", "--steps", "600", "--env", "grid-2x2",
+        "--out", out, "--workers", "1", "--no-plot", *TINY,
+    )  # fmt: skip
+    assert code == 0, err
+    assert not list(out.glob("*.png"))
+    code, stdout, err = run(capsys, "plot", out, "--to", tmp_path / "figs", "--prefix", "paper_")
+    assert code == 0, err
+    assert (tmp_path / "figs" / "paper_curves_grid-2x2.png").stat().st_size > 1000
+    code, stdout, err = run(capsys, "plot", trained)
+    assert code == 0, err
+    assert (trained / "curves.png").exists()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--bogus"],
+        ["train"],
+        ["train", "--env", "nowhere"],
+        ["train", "--env", "grid-2x2", "--algo", "sarsa"],
+        ["train", "--env", "grid-2x2", "--steps", "-5"],
+        ["train", "--env", "grid-2x2", "--set", "novalue"],
+        ["train", "--env", "grid-2x2", "--steps", "10", "--set", "bogus=1", "--out", "{tmp}/b"],
+        ["train", "--env", "grid-2x2", "--steps", "10", "--out", "{tmp}/file/run"],
+        ["train", "--env", "topo", "--steps", "10", "--out", "{tmp}/t"],
+        ["train", "--env", "topo", "--map", "{tmp}/missing.txt", "--steps", "10"],
+        ["bench", "compare", "--algo", "nope", "--out", "{tmp}/c"],
+        ["bench", "paper", "--env", "maze", "--out", "{tmp}/c"],
+        ["bench", "compare", "--steps", "10", "--out", "{tmp}/file/c"],
+        ["eval", "{tmp}/missing"],
+        ["render"],
+        ["plot", "{tmp}/missing"],
+        ["plot", "{tmp}"],
+    ],
+)
+def test_errors_are_one_line(argv, tmp_path, capsys):
+    (tmp_path / "file").write_text("not a directory")
+    code, _, err = run(capsys, *[a.replace("{tmp}", str(tmp_path)) for a in argv])
+    assert code != 0
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("topo-nav"), err
+
+
+def test_errors_without_traceback_via_subprocess(tmp_path):
+    result = subprocess.run(
+        [_script(), "train", "--env", "grid-2x2", "--out", str(tmp_path / "f" / "x"), "--steps",
+         "0"], capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_run_spec_ids_and_settings():
+    from cql_agents.bench.runs import RunSpec, run_settings
+
+    a = RunSpec("grid-3x3", "cql", 1, 5000, {"omega": 0.7, "eval_interval": 500})
+    b = RunSpec("grid-3x3", "cql", 1, 5000, (("eval_interval", 500), ("omega", 0.7)))
+    assert a == b and a.run_id == b.run_id and a.run_id.startswith("grid-3x3_cql_s1_n5000_")
+    assert RunSpec("grid-3x3", "cql", 1, 5000).run_id == "grid-3x3_cql_s1_n5000"
+    assert RunSpec.from_dict(a.to_dict()) == a
+    settings = run_settings(a)
+    assert settings["eval_interval"] == 500 and 500 % settings["log_interval"] == 0
+    with pytest.raises(ValueError, match="multiple of log_interval"):
+        RunSpec("grid-3x3", "cql", 1, 5000, {"eval_interval": 500, "log_interval": 300})
+    with pytest.raises(ValueError, match="unknown algo"):
+        RunSpec("grid-3x3", "sarsa", 1, 5000)
+
+
+def test_ray_backend_dispatch(tmp_path, monkeypatch):
+    import types
+
+    from cql_agents.bench import backends
+    from cql_agents.bench.runs import RunSpec
+
+    calls = []
+
+    def execute_ray(specs, out_dir, run_fn, address=None):
+        calls.append((len(specs), address))
+        return [run_fn(spec, out_dir) for spec in specs]
+
+    fake = types.ModuleType("cql_agents.bench.ray_backend")
+    fake.execute_ray = execute_ray
+    monkeypatch.setitem(sys.modules, "cql_agents.bench.ray_backend", fake)
+    specs = [
+        RunSpec("grid-2x2", "cql", s, 200, {"eval_episodes": 2, "final_episodes": 2})
+        for s in (0, 1)
+    ]
+    summaries = backends.execute(specs, tmp_path, backend="ray", address="auto")
+    assert calls == [(2, "auto")] and [s["run_id"] for s in summaries] == [s.run_id for s in specs]
+    backends.execute(specs, tmp_path, backend="ray")  # all finished: nothing dispatched
+    assert len(calls) == 1
