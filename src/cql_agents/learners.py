@@ -243,8 +243,10 @@ class CoordinatedQLearner(TabularLearner):
 
     def load_tables(self, tables: dict[str, np.ndarray]) -> None:
         super().load_tables(tables)
+        m = self.m
         self.history = [
-            deque((a for a in row if a >= 0), maxlen=self.m) for row in tables["history"]
+            deque(row if row[-1] >= 0 else [a for a in row if a >= 0], maxlen=m)
+            for row in np.asarray(tables["history"]).tolist()
         ]
         self._global_min, self._at_global_min = (int(x) for x in tables["global_min"])
 

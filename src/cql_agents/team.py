@@ -84,6 +84,8 @@ class TabularTeam:
             raise ValueError(f"q_init must be a finite number, got {q_init!r}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "numba":
+            import cql_agents.fast  # noqa: F401  (says how to install numba when it is missing)
         self.hyperparameters: dict[str, Any] = {
             "seed": seed,
             "gamma": float(gamma),

@@ -1,0 +1,22 @@
+"""The compiled backend (``backend="numba"``): the whole `learn` loop in numba nopython kernels.
+
+Needs the ``[fast]`` extra (``pip install "topo-nav[fast]"``) and an env with an exact tabular
+model (a topo_nav world: ``env.model`` and ``env.joint_state``). For the same seed it reproduces
+the Python backend exactly: tables, counters, histories, random-stream states and logger rows
+(all but ``wall_time``/``steps_per_second``), for CQL and every tabular baseline; a model can
+move between the backends at any step. See `cql_agents.fast.state` for how.
+"""
+
+from __future__ import annotations
+
+try:
+    import numba  # noqa: F401
+except ImportError as error:  # pragma: no cover - exercised by monkeypatching in the tests
+    raise ImportError(
+        'backend="numba" needs the optional numba dependency: pip install "topo-nav[fast]" '
+        '(or pip install numba); backend="python" works without it'
+    ) from error
+
+from cql_agents.fast.state import learn_compiled
+
+__all__ = ["learn_compiled"]

@@ -1,0 +1,214 @@
+"""The compiled backend (`backend="numba"`): exact equivalence with the Python loop, mixing the
+backends, save/load across them, and its errors (missing extra, env without an exact model)."""
+
+from __future__ import annotations
+
+import importlib
+import math
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from cql_agents import ALGORITHMS, CQL, CentralQ, IndependentQ  # noqa: E402
+from topo_nav_env import grid_v0, maze_v0  # noqa: E402
+
+WORLDS = {
+    "grid2": lambda: grid_v0.parallel_env(size=2),
+    "grid3": lambda: grid_v0.parallel_env(size=3),
+    "maze": maze_v0.parallel_env,
+}
+STEPS = {"grid2": 30_000, "grid3": 30_000, "maze": 20_000}
+TIMING = ("wall_time", "steps_per_second")
+
+
+def snapshot(team) -> dict:
+    """Everything learning leaves behind, but the timing columns of the log."""
+    env = team.env
+    return {
+        "tables": [learner.tables() for learner in team.learners],
+        "streams": [learner.stream.get_state() for learner in team.learners],
+        "explored": [learner.explored for learner in team.learners],
+        "env": (
+            env.np_random.bit_generator.state,
+            env._uniforms[env._next_uniform :],
+            env.joint_state,
+            env._cycles,
+            env.agents,
+            env.last_collision,
+        ),
+        "observations": {a: o.tolist() for a, o in team._observations.items()},
+        "infos": team._infos,
+        "rows": [{k: v for k, v in r.items() if k not in TIMING} for r in team.logger.records],
+        "counters": (team.num_timesteps, team._episodes, team._cumulative, team._episode_return),
+    }
+
+
+def assert_same(a, b, path="") -> None:
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for key in a:
+            assert_same(a[key], b[key], f"{path}/{key}")
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b), f"{path}: {len(a)} != {len(b)}"
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{path}[{i}]")
+    elif isinstance(a, np.ndarray):
+        assert a.shape == b.shape and a.dtype == b.dtype, path
+        assert np.array_equal(a, b), f"{path}: differs at {np.argwhere(a != b)[:3].tolist()}"
+    elif isinstance(a, float) and math.isnan(a):
+        assert isinstance(b, float) and math.isnan(b), path
+    else:
+        assert a == b and type(a) is type(b), f"{path}: {a!r} != {b!r}"
+
+
+@pytest.mark.parametrize("world", list(WORLDS))
+@pytest.mark.parametrize("name", list(ALGORITHMS))
+def test_identical_to_python(world, name):
+    cls, steps = ALGORITHMS[name], STEPS[world]
+    python = cls(WORLDS[world](), seed=7).learn(steps, log_interval=500)
+    numba = cls(WORLDS[world](), seed=7, backend="numba").learn(steps, log_interval=500)
+    assert len(python.logger.records) == steps // 500
+    assert_same(snapshot(python), snapshot(numba))
+
+
+@pytest.mark.parametrize("cls", [CQL, CentralQ, IndependentQ])
+def test_mixed_backends_and_callback(cls):
+    """python 10k then numba 10k == numba 10k then python 10k == python 20k == numba 20k."""
+    make = WORLDS["grid3"]
+    reference = cls(make(), seed=3).learn(20_000, log_interval=500)
+    mixed = cls(make(), seed=3).learn(10_000, log_interval=500)
+    mixed.backend = "numba"
+    mixed.learn(10_000, log_interval=500)
+    back = cls(make(), seed=3, backend="numba").learn(10_000, log_interval=500)
+    back.backend = "python"
+    back.learn(10_000, log_interval=500)
+    rows = []
+    compiled = cls(make(), seed=3, backend="numba")
+    compiled.learn(20_000, callback=rows.append, log_interval=500)
+    for other in (mixed, back, compiled):
+        assert_same(snapshot(reference), snapshot(other))
+    assert [r["step"] for r in rows] == list(range(500, 20_001, 500))
+    # a call ending mid-interval drops that interval's counters in both backends
+    split = cls(make(), seed=3).learn(6_999, log_interval=700).learn(13_001, log_interval=700)
+    uneven = cls(make(), seed=3, backend="numba")
+    uneven.learn(6_999, callback=lambda row: None, log_interval=700)
+    uneven.learn(13_001, log_interval=700)
+    assert_same(snapshot(split), snapshot(uneven))
+
+
+def test_callback_stops_at_the_same_step():
+    stop = lambda row: row["step"] < 3_000  # noqa: E731
+    python = CQL(WORLDS["grid3"](), seed=1).learn(10_000, callback=stop, log_interval=500)
+    numba = CQL(WORLDS["grid3"](), seed=1, backend="numba")
+    numba.learn(10_000, callback=stop, log_interval=500)
+    assert numba.num_timesteps == 3_000
+    assert_same(snapshot(python), snapshot(numba))
+
+
+def test_global_epsilon_scope_and_constant_alpha():
+    kwargs = {"seed": 5, "epsilon_scope": "global", "alpha": 0.2, "k": 2, "m": 12}
+    python = CQL(WORLDS["grid2"](), **kwargs).learn(20_000)
+    numba = CQL(WORLDS["grid2"](), backend="numba", **kwargs).learn(20_000)
+    assert_same(snapshot(python), snapshot(numba))
+
+
+def test_save_load_across_backends(tmp_path):
+    make = WORLDS["grid3"]
+    reference = CQL(make(), seed=2).learn(8_000).learn(8_000)
+    numba = CQL(make(), seed=2, backend="numba").learn(8_000)
+    numba.save(tmp_path / "numba.npz")
+    loaded = CQL.load(tmp_path / "numba.npz", make(), backend="python")
+    python = CQL(make(), seed=2).learn(8_000)
+    python.save(tmp_path / "python.npz")
+    loaded_numba = CQL.load(tmp_path / "python.npz", make(), backend="numba")
+    for model in (loaded, loaded_numba):
+        assert model.num_timesteps == 8_000
+        assert_same([lr.tables() for lr in model.learners], [lr.tables() for lr in numba.learners])
+    env = make()
+    obs, _ = env.reset(seed=0)
+    for _ in range(10):  # same predict streams, same tables: same actions
+        action = loaded.predict(obs)
+        assert action == loaded_numba.predict(obs)
+        obs, *_ = env.step(action)
+        if not env.agents:
+            obs, _ = env.reset()
+    # a loaded model resumes with a fresh env episode (as load documents): both backends agree
+    loaded.learn(8_000)
+    loaded_numba.learn(8_000)
+    assert_same(
+        [lr.tables() for lr in loaded.learners], [lr.tables() for lr in loaded_numba.learners]
+    )
+    assert reference.num_timesteps == loaded.num_timesteps
+
+
+def test_predict_after_compiled_learning():
+    model = CQL(WORLDS["grid2"](), seed=0, backend="numba").learn(30_000)
+    python = CQL(WORLDS["grid2"](), seed=0).learn(30_000)
+    env = WORLDS["grid2"]()
+    obs, _ = env.reset(seed=4)
+    for _ in range(20):
+        action = model.predict(obs)
+        assert action == python.predict(obs)
+        obs, _, term, trunc, _ = env.step(action)
+        if any(term.values()) or any(trunc.values()):
+            obs, _ = env.reset()
+
+
+def test_missing_extra_says_how_to_install(monkeypatch):
+    for name in [m for m in sys.modules if m.startswith("cql_agents.fast")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "numba", None)
+    with pytest.raises(ImportError, match=r'pip install "topo-nav\[fast\]"'):
+        CQL(WORLDS["grid2"](), seed=0, backend="numba")
+    with pytest.raises(ImportError, match=r"topo-nav\[fast\]"):
+        importlib.import_module("cql_agents.fast")
+
+
+def test_env_without_exact_model_is_refused():
+    from pettingzoo.test import parallel_api_test  # noqa: F401  (pettingzoo is a dependency)
+
+    class NoModel(grid_v0.raw_env):
+        """A world that hides its model: keyed by observations only."""
+
+        def __getattribute__(self, name):
+            if name == "joint_state":
+                raise AttributeError(name)
+            return super().__getattribute__(name)
+
+    model = CQL(NoModel(size=2), seed=0, backend="numba")
+    with pytest.raises(ValueError, match=r"exact tabular model \(env.model and env.joint_state"):
+        model.learn(10)
+    with pytest.raises(ValueError, match="state_fn"):
+        CQL(WORLDS["grid2"](), seed=0, backend="numba", state_fn=lambda env: 0).learn(10)
+
+
+def test_wrapped_world_is_refused():
+    from topo_nav_env.wrappers import BeliefStateWrapper
+
+    env = BeliefStateWrapper(WORLDS["grid2"](), sensor_noise=0.1, seed=0)
+    model = CQL(env, seed=0, backend="numba")
+    with pytest.raises(ValueError, match="exact tabular model"):
+        model.learn(10)
+
+
+def test_callback_sees_the_current_tables():
+    """A callback that predicts or saves mid-training sees the tables learned so far."""
+
+    def tables_at_each_row(backend):
+        model = CQL(grid_v0.parallel_env(size=2), seed=3, backend=backend)
+        seen = []
+        model.learn(
+            3000,
+            log_interval=500,
+            callback=lambda row: seen.append(np.asarray(model.learners[0].q).copy()),
+        )
+        return seen
+
+    python, compiled = tables_at_each_row("python"), tables_at_each_row("numba")
+    assert len(python) == len(compiled) == 6
+    for a, b in zip(python, compiled, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(python[0], python[-1])
