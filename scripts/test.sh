@@ -2,7 +2,7 @@
 # Install everything the tests need into .venv, lint, then run the whole test suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source scripts/setup.sh "dev,sb3,fast,plot"
-ruff check src tests benchmarks
-ruff format --check src tests benchmarks
+source scripts/setup.sh "dev,sb3,fast,plot,ray"
+ruff check src tests benchmarks examples
+ruff format --check src tests benchmarks examples
 python -m pytest -q "$@"
