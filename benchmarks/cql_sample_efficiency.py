@@ -1,6 +1,6 @@
 """Steps to coordination per world and algorithm, default hyperparameters, over seeds.
 
-    python benchmarks/cql_sample_efficiency.py [--world grid-2,grid-3] [--seeds 20]
+    python benchmarks/cql_sample_efficiency.py [--world grid-2x2,grid-3x3] [--seeds 20]
         [--algos cql,independent-q,joint-action-q,central-q] [--budget 2] [--jobs 2]
 
 Each seed learns in chunks (1,000 steps on grid 2x2, 2,500 on grid 3x3, 2% of the target
@@ -22,21 +22,17 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 from cql_agents import ALGORITHMS, evaluate
-from topo_nav_env import grid_v0, maze_v0
+from cql_agents.bench import registry
 from topo_nav_env.solve import value_iteration
 
-TARGETS = {"grid-2": 10_000, "grid-3": 50_000, "maze": 5_000_000}
-CHUNKS = {"grid-2": 1_000, "grid-3": 2_500}
+TARGETS = {"grid-2x2": 10_000, "grid-3x3": 50_000, "maze": 5_000_000}
+CHUNKS = {"grid-2x2": 1_000, "grid-3x3": 2_500}
 REQUIRED_FRACTION = 0.95
 
 
 def make_env(world: str):
-    kind, _, size = world.partition("-")
-    if kind == "grid":
-        return grid_v0.parallel_env(size=int(size or 3))
-    if kind == "maze":
-        return maze_v0.parallel_env()
-    raise SystemExit(f"unknown world {world!r} (grid-N or maze)")
+    """A world by its CLI name (grid-2x2, grid-3x3, maze, ...)."""
+    return registry.make_env_fn(world)()
 
 
 def optimal_start_value(world: str) -> float:
@@ -66,7 +62,7 @@ def summarise(world: str, name: str, results: list[int | None], budget: int) -> 
     def show(x: float) -> str:
         return f">{budget:,}" if math.isinf(x) else f"{x:,.0f}"
 
-    line = f"{world:<8}{name:<16}{len(results):>6}{show(median):>12}{show(worst):>12}"
+    line = f"{world:<10}{name:<16}{len(results):>6}{show(median):>12}{show(worst):>12}"
     if target is not None:
         within = sum(v <= target for v in values) / len(values)
         verdict = "ok" if within >= REQUIRED_FRACTION else "MISSED"
@@ -76,7 +72,11 @@ def summarise(world: str, name: str, results: list[int | None], budget: int) -> 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--world", default="grid-2,grid-3", help="comma list: grid-N, maze")
+    parser.add_argument(
+        "--world",
+        default="grid-2x2,grid-3x3",
+        help="comma list of CLI world names: grid-2x2, grid-3x3, maze",
+    )
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--algos", default="cql", help=f"comma list of {sorted(ALGORITHMS)}")
     parser.add_argument(
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--verbose", action="store_true", help="print every seed")
     args = parser.parse_args(argv)
     print(
-        f"{'world':<8}{'algorithm':<16}{'seeds':>6}{'median':>12}{'worst':>12}"
+        f"{'world':<10}{'algorithm':<16}{'seeds':>6}{'median':>12}{'worst':>12}"
         f"{'target':>12}{'within':>10}"
     )
     for world in args.world.split(","):

@@ -1,6 +1,6 @@
 """Throughput of the tabular learners' `learn` through the ParallelEnv (Python backend).
 
-    python benchmarks/cql_throughput.py [--world grid-3] [--steps 20000] [--repeats 5]
+    python benchmarks/cql_throughput.py [--world grid-3x3] [--steps 20000] [--repeats 5]
 
 For each algorithm: env steps per second of ``model.learn`` on the same env and loop, as the
 median over `repeats` runs (each on a fresh model, after a 2,000-step warm-up so the tables and
@@ -19,19 +19,15 @@ import statistics
 import time
 
 from cql_agents import ALGORITHMS
-from topo_nav_env import grid_v0, maze_v0
+from cql_agents.bench import registry
 
 TARGET_RATE = 20_000
 TARGET_RATIO = 2.0
 
 
 def make_env(world: str):
-    kind, _, size = world.partition("-")
-    if kind == "grid":
-        return grid_v0.parallel_env(size=int(size or 3))
-    if kind == "maze":
-        return maze_v0.parallel_env()
-    raise SystemExit(f"unknown world {world!r} (grid-N or maze)")
+    """A world by its CLI name (grid-2x2, grid-3x3, maze, ...)."""
+    return registry.make_env_fn(world)()
 
 
 def run_once(name: str, world: str, steps: int, seed: int, warmup: int = 2_000):
@@ -46,7 +42,7 @@ def run_once(name: str, world: str, steps: int, seed: int, warmup: int = 2_000):
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--world", default="grid-3")
+    parser.add_argument("--world", default="grid-3x3")
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--algos", default=",".join(ALGORITHMS))

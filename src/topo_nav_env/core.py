@@ -310,20 +310,6 @@ class TeamNavEnv(ParallelEnv):
             raise ValueError(f"options['state'] {value!r} is terminal")
         return state
 
-    def _joint_action(self, actions: dict) -> int:
-        joint = 0
-        try:
-            for agent, table in self._action_tables:
-                a = actions[agent]
-                joint += table[a]
-                if type(a) not in _INT_TYPES:
-                    raise KeyError(agent)
-        except (KeyError, TypeError):
-            self._raise_for_actions(actions)
-        if len(actions) != len(self._action_tables):
-            self._raise_for_actions(actions)
-        return joint
-
     def _raise_for_actions(self, actions: Any) -> None:
         if not isinstance(actions, dict):
             raise TypeError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
@@ -345,7 +331,7 @@ class TeamNavEnv(ParallelEnv):
         agents = self.agents
         if not agents:
             raise ValueError("step() called after every agent is done; call reset() first")
-        # validation inlined from `_joint_action` (this is the hot path)
+        # validate and index the joint action in one pass (this is the hot path)
         key = self._state * self._num_joint_actions
         try:
             for agent, table in self._action_tables:
