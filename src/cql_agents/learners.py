@@ -201,17 +201,12 @@ class CoordinatedQLearner(TabularLearner):
         )
 
     def _exploit(self, s: int, allowed, explore: bool) -> int:
-        history = self.history[s]
-        if len(history) < self.k:
-            if explore:  # too little history to play BAP: act as in exploration
-                self.explored = True
-                return self._boltzmann(s, allowed)
-            return self._greedy(self.own_values(s), allowed)
-        row = self.q[s]
-        eps = self.epsilon(min(self.n_sa[s]) if self.epsilon.scope == "state" else self._global_min)
-        return biased_play(
-            row, eps, history, self.k, self.own, self.rest, self.stride, allowed, self.stream
-        )
+        """Too little history in `s` to play BAP (`act` plays BAP otherwise): act as in
+        exploration while learning, greedily when predicting."""
+        if explore:
+            self.explored = True
+            return self._boltzmann(s, allowed)
+        return self._greedy(self.own_values(s), allowed)
 
     def observe(self, s: int, joint: int, reward: float, s2: int, terminated: bool) -> None:
         if self.epsilon.scope == "global" and self.n_sa[s][joint] == self._global_min:

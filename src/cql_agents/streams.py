@@ -30,10 +30,6 @@ class UniformStream:
         self.position = i + 1
         return self.buffer[i]
 
-    def below(self, n: int) -> int:
-        """A uniform integer in ``0..n-1`` (``floor(u * n)``)."""
-        return int(self() * n)
-
     # state for saving and for the compiled backend
     def get_state(self) -> dict:
         rest = self.buffer[self.position :]

@@ -325,8 +325,9 @@ class TabularTeam:
         learners, num_learners = self.learners, len(self.learners)
         state_key, ensure, decide, update = adapter.state_key, self._key, self._decide, self._update
         joint_index = adapter.joint_index
+        key = ensure(state_key(observations))
+        self._last_key = None  # `learn` keys transitions itself; a custom loop's `act` is void
         for _ in range(total_timesteps):
-            key = self._last_key = ensure(state_key(observations))
             actions = decide(key, observations, infos, True, env.agents)
             stats.decisions += num_learners
             for learner in learners:
@@ -337,8 +338,9 @@ class TabularTeam:
             if optimal is not None and optimal[key, joint]:
                 stats.optimal += 1
             # `observe`, with the keys of the env being stepped
-            update(key, joint, rewards, ensure(state_key(next_observations)), terminations)
-            self._last_key = None
+            next_key = ensure(state_key(next_observations))
+            update(key, joint, rewards, next_key, terminations)
+            key = next_key
             reward = next(iter(rewards.values()))
             self._episode_return += reward
             self._cumulative += reward
@@ -355,6 +357,7 @@ class TabularTeam:
                 self._episodes += 1
                 self._episode_return = 0.0
                 observations, infos = env.reset()
+                key = ensure(state_key(observations))
             if self.num_timesteps % log_interval == 0:
                 now = time.perf_counter()
                 row = self._log_row(stats, now - start, stats.steps / max(now - tick, 1e-9))
@@ -455,10 +458,8 @@ class _Progress:
 
     def __init__(self, total: int) -> None:
         self.total, self.start = total, time.perf_counter()
-        self.first: int | None = None
 
     def update(self, step: int) -> None:
-        self.first = step if self.first is None else self.first
         rate = step / max(time.perf_counter() - self.start, 1e-9)
         print(f"\r{step:,} steps  {rate:,.0f} steps/s", end="", file=sys.stderr, flush=True)
 

@@ -9,7 +9,6 @@ stepper and the compiled learners use, so every stepper gives the same trajector
 
 from __future__ import annotations
 
-import bisect
 import weakref
 from bisect import bisect_right
 from collections.abc import Sequence
@@ -243,8 +242,8 @@ class TeamNavEnv(ParallelEnv):
         ]
         self._num_joint_actions = num_actions
         tables = _step_tables(self.model)
-        self._tables, self._code_rewards = tables, tables.code_rewards
-        self._rows, self._obs_cache, self._terminal = tables.rows, tables.obs, tables.terminal
+        self._tables = tables
+        self._rows, self._terminal = tables.rows, tables.terminal
         self._initial_cdf = np.cumsum(self.model.initial).tolist()
         self._initial_cdf[-1] = 1.0
         self.np_random, self._np_random_seed = seeding.np_random(None)
@@ -289,7 +288,7 @@ class TeamNavEnv(ParallelEnv):
         if seed is not None:
             self.np_random, self._np_random_seed = seeding.np_random(seed)
             self._uniforms, self._next_uniform = [], 0
-        state = bisect.bisect_right(self._initial_cdf, self._uniform())
+        state = bisect_right(self._initial_cdf, self._uniform())
         if options and "state" in options:
             state = self._state_option(options["state"])
         self._state, self._cycles = state, 0

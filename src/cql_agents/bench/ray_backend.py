@@ -50,11 +50,8 @@ def _summary_path(spec: Any, out_dir: Path) -> Path:
 
 
 def _finished(spec: Any, out_dir: Path) -> bool:
-    """`runs.is_finished` when the bench module provides it, else ``summary.json`` exists."""
-    try:
-        from cql_agents.bench.runs import is_finished
-    except ImportError:
-        return _summary_path(spec, out_dir).is_file()
+    from cql_agents.bench.runs import is_finished
+
     return bool(is_finished(spec, out_dir))
 
 

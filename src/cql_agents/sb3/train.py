@@ -25,7 +25,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from cql_agents.sb3.central import CentralEnv, central_observation, joint_to_actions
 from cql_agents.sb3.encoders import AgentCodec
-from cql_agents.sb3.vec_env import SharedVecEnv, check_shared_actions, shared_row
+from cql_agents.sb3.vec_env import SharedVecEnv, shared_row
 
 ALGOS = {"PPO": PPO, "A2C": A2C, "DQN": DQN}
 MODES = ("shared", "central")
@@ -184,8 +184,7 @@ def train_sb3(
         torch.set_num_threads(int(torch_threads))
     venv = make_vec_env(env_fn, mode, n_envs=n_envs, encoder=encoder, seed=seed)
     if mode == "shared":
-        codec, per_step = venv.codec, venv.n_agents
-        check_shared_actions(codec)
+        codec, per_step = venv.codec, venv.n_agents  # SharedVecEnv checked the action spaces
         gamma = _env_gamma(venv.envs[0])
     else:
         central = venv.envs[0]
