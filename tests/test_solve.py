@@ -164,3 +164,12 @@ def test_evaluate_policy_rejects_bad_policies():
         solve.evaluate_policy(model, np.full((16, 16), 0.5))
     with pytest.raises(RuntimeError, match="did not converge"):
         solve.value_iteration(model, max_iter=2)
+
+
+def test_optimal_q_is_value_iteration_computed_once_per_model():
+    model = grid_v0.parallel_env(size=2).unwrapped.model
+    q = solve.optimal_q(model)
+    np.testing.assert_array_equal(q, solve.value_iteration(model))
+    assert solve.optimal_q(model) is q
+    with pytest.raises(ValueError, match="read-only"):
+        q[0, 0] = 1.0

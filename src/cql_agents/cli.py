@@ -264,11 +264,11 @@ class _OptimalPolicy:
     """Greedy on Q* of the exact model, acting on the true joint state (a reference)."""
 
     def __init__(self, env) -> None:
-        from topo_nav_env.solve import value_iteration
+        from topo_nav_env.solve import optimal_q
 
         self.env = env.unwrapped
         self.model = self.env.model
-        self.q = value_iteration(self.model)
+        self.q = optimal_q(self.model)
 
     def predict(self, observations: dict) -> dict:
         joint = int(self.q[self.env.joint_state].argmax())

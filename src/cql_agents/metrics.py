@@ -80,9 +80,9 @@ class IntervalStats:
 
 def optimal_action_mask(model, tol: float = 1e-6) -> np.ndarray:
     """``mask[s, a]``: joint action a is optimal in state s under Q* (value iteration)."""
-    from topo_nav_env.solve import value_iteration
+    from topo_nav_env.solve import optimal_q
 
-    q = value_iteration(model)
+    q = optimal_q(model)
     return q >= q.max(axis=1, keepdims=True) - tol
 
 

@@ -7,9 +7,13 @@ Terminal states are absorbing with value 0, so ``Q*(s, a) = R(s, a) + gamma * E[
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from topo_nav_env.model import TabularModel
+
+_OPTIMAL_Q: weakref.WeakKeyDictionary[TabularModel, np.ndarray] = weakref.WeakKeyDictionary()
 
 
 def _converged(delta: float, gamma: float, tol: float) -> bool:
@@ -29,6 +33,15 @@ def value_iteration(model: TabularModel, tol: float = 1e-9, max_iter: int = 100_
         if _converged(delta, model.gamma, tol):
             return rewards + model.gamma * model.expected_next(values) * ~model.terminal[:, None]
     raise RuntimeError(f"value iteration did not converge to tol={tol} in {max_iter} iterations")
+
+
+def optimal_q(model: TabularModel) -> np.ndarray:
+    """`value_iteration(model)` computed once per model (a read-only array)."""
+    q = _OPTIMAL_Q.get(model)
+    if q is None:
+        q = _OPTIMAL_Q[model] = value_iteration(model)
+        q.flags.writeable = False
+    return q
 
 
 def optimal_joint_actions(q: np.ndarray, state: int, tol: float = 1e-6) -> np.ndarray:

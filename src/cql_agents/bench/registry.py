@@ -163,25 +163,14 @@ def base_model(env: Any):
     return getattr(getattr(env, "unwrapped", env), "model", None)
 
 
-_VALUES: dict[int, tuple[Any, float]] = {}
-
-
-def _optimal_value(model) -> float:
-    cached = _VALUES.get(id(model))
-    if cached is None or cached[0] is not model:
-        from topo_nav_env.solve import value_iteration
-
-        q = value_iteration(model)
-        cached = _VALUES[id(model)] = (model, float(q[model.start_state].max()))
-    return cached[1]
-
-
 def optimal_value(env: Any) -> float | None:
     """V*(start) of the env's exact model (value iteration, cached per model), or None."""
+    from topo_nav_env.solve import optimal_q
+
     model = base_model(env)
     if model is None:
         return None
-    return _optimal_value(model)
+    return float(optimal_q(model)[model.start_state].max())
 
 
 # ---------------------------------------------------------------------- algorithms
