@@ -173,3 +173,81 @@ def test_optimal_q_is_value_iteration_computed_once_per_model():
     assert solve.optimal_q(model) is q
     with pytest.raises(ValueError, match="read-only"):
         q[0, 0] = 1.0
+
+
+@pytest.fixture(scope="module")
+def solved_maze():
+    env = maze_v0.parallel_env()
+    return env, solve.optimal_q(env.unwrapped.model)
+
+
+def test_tabulate_policy_visits_only_reachable_states(solved_maze):
+    env, q = solved_maze
+    model = env.unwrapped.model
+    greedy = solve.greedy_policy(q)
+    asked = []
+    policy, states = solve.tabulate_policy(model, lambda s: asked.append(s) or int(greedy[s]))
+    # each reached non-terminal state is asked once; the set is small and closed
+    assert sorted(asked) == sorted(s for s in states.tolist() if not model.terminal[s])
+    assert model.start_state in states and len(states) < model.num_states // 10
+    successors = model.next_states[states, policy[states]][
+        model.next_probs[states, policy[states]] > 0
+    ]
+    assert set(successors.tolist()) <= set(states.tolist())
+    assert solve.tabulate_policy(model, lambda s: int(greedy[s]), max_states=100) is None
+
+
+def test_evaluate_policy_on_a_closed_set_equals_the_full_evaluation(solved_maze):
+    env, q = solved_maze
+    model = env.unwrapped.model
+    policy, states = solve.tabulate_policy(model, lambda s: int(q[s].argmin()))  # a bad policy
+    restricted = solve.evaluate_policy(model, policy, states=states)
+    full = solve.evaluate_policy(model, policy)
+    np.testing.assert_allclose(restricted[states], full[states], atol=1e-8)
+    assert np.isnan(np.delete(restricted, states)).all()
+    start = model.start_state
+    greedy = solve.greedy_policy(q)
+    policy, states = solve.tabulate_policy(model, lambda s: int(greedy[s]))
+    value = solve.evaluate_policy(model, policy, states=states)[start]
+    assert value == pytest.approx(q[start].max(), abs=1e-7)
+
+
+def test_evaluate_policy_rejects_a_set_the_policy_leaves(solved_maze):
+    env, q = solved_maze
+    model = env.unwrapped.model
+    policy = solve.greedy_policy(q)
+    with pytest.raises(ValueError, match="not closed under the policy: state"):
+        solve.evaluate_policy(model, policy, states=np.array([model.start_state]))
+    with pytest.raises(ValueError, match="integer joint actions"):
+        solve.success_probability(model, policy.astype(float), 200)
+
+
+def test_success_probability_matches_monte_carlo_on_the_maze(solved_maze):
+    env, q = solved_maze
+    model = env.unwrapped.model
+    policy = solve.greedy_policy(q)
+    exact = solve.success_probability(model, policy, horizon=200)[model.start_state]
+    # the optimal policy takes a collision risk in the corridor
+    assert 0.8 < exact < 0.95
+    n, successes = 2000, 0
+    for seed in range(n):
+        env.reset(seed=seed)
+        collided = False
+        while env.agents:
+            joint = int(policy[env.unwrapped.joint_state])
+            _, _, terms, _, infos = env.step(
+                dict(zip(env.agents, model.decode_actions(joint), strict=True))
+            )
+            collided |= infos["robot_0"]["collision"]
+        successes += terms["robot_0"] and not collided
+    stderr = math.sqrt(exact * (1 - exact) / n)
+    assert abs(successes / n - exact) < 5 * stderr, (successes / n, exact)
+
+
+def test_success_probability_counts_the_horizon(solved_grid):
+    env, q = solved_grid
+    model = env.unwrapped.model
+    policy = solve.greedy_policy(q)
+    start = model.start_state
+    assert solve.success_probability(model, policy, horizon=200)[start] == pytest.approx(1.0)
+    assert solve.success_probability(model, policy, horizon=1)[start] == 0.0

@@ -51,14 +51,22 @@ def optimal_joint_actions(q: np.ndarray, state: int, tol: float = 1e-6) -> np.nd
 
 
 def evaluate_policy(
-    model: TabularModel, policy: np.ndarray, tol: float = 1e-9, max_iter: int = 100_000
+    model: TabularModel,
+    policy: np.ndarray,
+    tol: float = 1e-9,
+    max_iter: int = 100_000,
+    states: np.ndarray | None = None,
 ) -> np.ndarray:
     """Exact (to `tol`) value V^pi of a policy.
 
     `policy` is either a deterministic joint action per state, shape (num_states,), or joint-action
-    probabilities per state, shape (num_states, num_joint_actions).
+    probabilities per state, shape (num_states, num_joint_actions). With `states` (a set closed
+    under a deterministic policy, as `tabulate_policy` returns) only those states are evaluated;
+    the others are NaN.
     """
     policy = np.asarray(policy)
+    if states is not None:
+        return _evaluate_on(model, policy, states, tol, max_iter)
     if policy.shape == (model.num_states,):
         if not np.issubdtype(policy.dtype, np.integer):
             raise TypeError(
@@ -94,6 +102,89 @@ def evaluate_policy(
     raise RuntimeError(f"policy evaluation did not converge to tol={tol} in {max_iter} iterations")
 
 
+def _evaluate_on(model, policy, states, tol: float, max_iter: int) -> np.ndarray:
+    states, successors, probs, _ = _policy_chain(model, policy, states)
+    actions = policy[states]
+    rewards = (probs * model.next_rewards[states, actions]).sum(axis=1)
+    values = np.zeros(len(states))
+    for _ in range(max_iter):
+        new_values = rewards + model.gamma * (probs * values[successors]).sum(axis=1)
+        delta = float(np.abs(new_values - values).max())
+        values = new_values
+        if _converged(delta, model.gamma, tol):
+            out = np.full(model.num_states, np.nan)
+            out[states] = values
+            return out
+    raise RuntimeError(f"policy evaluation did not converge to tol={tol} in {max_iter} iterations")
+
+
 def greedy_policy(q: np.ndarray) -> np.ndarray:
     """The lowest-index arg-max joint action per state (a centralised optimal policy)."""
     return np.asarray(q).argmax(axis=1)
+
+
+def tabulate_policy(
+    model: TabularModel, choose, max_states: int | None = None
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """A deterministic policy's table on the states it can reach from the start.
+
+    `choose(state) -> joint action` is called once per non-terminal state reachable from the
+    initial distribution under the policy itself. Returns ``(policy, states)``: the table (0 where
+    not reached) and the sorted reached states, a set closed under the policy, so
+    ``evaluate_policy(model, policy, states=states)`` is its exact value; or None when more than
+    `max_states` states are reached (a policy that wanders is not worth tabulating in full).
+    """
+    policy = np.zeros(model.num_states, dtype=np.int64)
+    seen = set(np.flatnonzero(model.initial > 0).tolist())
+    stack = list(seen)
+    while stack:
+        if max_states is not None and len(seen) > max_states:
+            return None
+        s = stack.pop()
+        if model.terminal[s]:
+            continue
+        a = policy[s] = choose(s)
+        for s2 in model.next_states[s, a][model.next_probs[s, a] > 0].tolist():
+            if s2 not in seen:
+                seen.add(s2)
+                stack.append(s2)
+    return policy, np.array(sorted(seen), dtype=np.int64)
+
+
+def _policy_chain(model: TabularModel, policy: np.ndarray, states: np.ndarray | None):
+    """(states, successor positions, probabilities, collision flags) of a deterministic policy,
+    over all states or over a closed subset (successors as positions in `states`)."""
+    policy = np.asarray(policy)
+    if policy.shape != (model.num_states,) or not np.issubdtype(policy.dtype, np.integer):
+        raise ValueError(
+            f"policy must be integer joint actions of shape ({model.num_states},), got "
+            f"{policy.dtype} {policy.shape}"
+        )
+    states = np.arange(model.num_states) if states is None else np.asarray(states)
+    actions = policy[states]
+    position = np.full(model.num_states, -1, dtype=np.int64)
+    position[states] = np.arange(len(states))
+    probs = np.where(model.terminal[states, None], 0.0, model.next_probs[states, actions])
+    successors = position[model.next_states[states, actions]]
+    leaks = (successors < 0) & (probs > 0)
+    if leaks.any():
+        s = int(states[np.flatnonzero(leaks.any(axis=1))[0]])
+        raise ValueError(f"states is not closed under the policy: state {s} leaves it")
+    successors = np.maximum(successors, 0)
+    return states, successors, probs, model.next_collisions[states, actions]
+
+
+def success_probability(
+    model: TabularModel, policy: np.ndarray, horizon: int, states: np.ndarray | None = None
+) -> np.ndarray:
+    """Exact probability, per state, that a deterministic policy reaches a terminal state
+    within `horizon` steps with no collision on the way (NaN outside `states`)."""
+    states, successors, probs, collisions = _policy_chain(model, policy, states)
+    safe = probs * ~collisions.astype(bool)
+    terminal = model.terminal[states]
+    success = terminal.astype(float)
+    for _ in range(horizon):
+        success = np.where(terminal, 1.0, (safe * success[successors]).sum(axis=1))
+    out = np.full(model.num_states, np.nan)
+    out[states] = success
+    return out
