@@ -2,6 +2,7 @@
 
     python benchmarks/cql_sample_efficiency.py [--world grid-2x2,grid-3x3] [--seeds 20]
         [--algos cql,independent-q,joint-action-q,central-q] [--budget 2] [--jobs 2]
+        [--set q_init=10 --set omega=0.6]   # hyperparameters other than the defaults
 
 Each seed learns in chunks (1,000 steps on grid 2x2, 2,500 on grid 3x3, 2% of the target
 otherwise); after each chunk the `predict` policy is evaluated with
@@ -23,6 +24,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 from cql_agents import ALGORITHMS, evaluate
 from cql_agents.bench import registry
+from cql_agents.cli import parse_assignment
 from topo_nav_env.solve import value_iteration
 
 TARGETS = {"grid-2x2": 10_000, "grid-3x3": 50_000, "maze": 5_000_000}
@@ -40,11 +42,11 @@ def optimal_start_value(world: str) -> float:
     return float(value_iteration(model).max(axis=1)[model.start_state])
 
 
-def steps_to_coordination(job: tuple[str, str, int, int, int, float]) -> tuple[int | None, float]:
+def steps_to_coordination(job: tuple) -> tuple[int | None, float]:
     """(steps at the first coordinated evaluation or None, wall seconds) for one seed."""
-    world, name, seed, chunk, budget, v_star = job
+    world, name, seed, chunk, budget, v_star, settings = job
     start = time.perf_counter()
-    model = ALGORITHMS[name](make_env(world), seed=seed)
+    model = ALGORITHMS[name](make_env(world), seed=seed, **settings)
     eval_env = make_env(world)
     while model.num_timesteps < budget:
         model.learn(chunk, log_interval=chunk)
@@ -85,7 +87,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--chunk", type=int, default=None, help="steps between evaluations")
     parser.add_argument("--jobs", type=int, default=1, help="worker processes")
     parser.add_argument("--verbose", action="store_true", help="print every seed")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        type=parse_assignment,
+        metavar="NAME=VALUE",
+        help="a hyperparameter instead of its default (repeatable)",
+    )
     args = parser.parse_args(argv)
+    settings = dict(args.set)
+    if settings:
+        print(f"settings: {settings}")
     print(
         f"{'world':<10}{'algorithm':<16}{'seeds':>6}{'median':>12}{'worst':>12}"
         f"{'target':>12}{'within':>10}"
@@ -98,7 +111,9 @@ def main(argv: list[str] | None = None) -> None:
         for name in args.algos.split(","):
             if name not in ALGORITHMS:
                 raise SystemExit(f"unknown algorithm {name!r}; choose from {sorted(ALGORITHMS)}")
-            jobs = [(world, name, seed, chunk, budget, v_star) for seed in range(args.seeds)]
+            jobs = [
+                (world, name, seed, chunk, budget, v_star, settings) for seed in range(args.seeds)
+            ]
             start = time.perf_counter()
             if args.jobs > 1:
                 with ProcessPoolExecutor(args.jobs) as pool:

@@ -1,16 +1,22 @@
-"""Steps to a near-optimal policy on the maze, measured exactly (numba backend).
+"""Steps to a near-optimal policy on the maze, measured exactly (numba backend), over seeds.
 
-    python benchmarks/maze_exact.py [--algos cql,central-q] [--seeds 5] [--budget 2e7] [--defaults]
+    python benchmarks/maze_exact.py [--algos cql,central-q] [--seeds 20] [--budget 2e7]
+        [--chunk 5e5] [--jobs 2] [--defaults] [--set q_init=12 ...]
 
-Learns in chunks; after each chunk it tabulates the `predict` policy on every joint state and
-evaluates it *exactly* on the model (`solve.evaluate_policy`), and stops at the first chunk where
-V^pi(start) >= 0.98 V*(start). Monte-Carlo evaluation is too noisy for a 2% criterion here (one
-episode's return ranges from -10 to 20). It also prints the Q*-optimal policy's own success rate:
-on the maze the optimal policy accepts some collision risk, so "success >= 99%" is out of reach
-for any policy there.
+Each seed learns in chunks. After each chunk the `predict` policy is screened with 20 Monte-Carlo
+episodes (skipped while fewer than half reach the goal without collision, far from the criterion)
+and otherwise tabulated on the states it reaches from the start (`solve.tabulate_policy`) and
+evaluated *exactly* (`solve.evaluate_policy`, `solve.success_probability`). The run stops at the
+first chunk where V^pi(start) >= 0.98 V*(start). Monte-Carlo evaluation alone is too noisy for a
+2% criterion here (one episode's return ranges from -10 to 20).
 
-By default the runs use the maze settings `MAZE` (moderate optimism, slowly decaying exploration,
-a tight epsilon); `--defaults` uses the library defaults instead.
+Only the value criterion is used on the maze: the Q*-optimal policy itself reaches the goal
+without collision with probability 0.906 (printed below), so the grids' "success >= 99%" is out of
+reach for a near-optimal policy there. The success probability of each policy is printed.
+
+Targets (issue 3): CQL within 1.5x the steps CentralQ needs (its median here) and within 5*10^6,
+in >= 95% of 20 seeds. By default the runs use the maze settings `MAZE`; `--defaults` uses the
+library defaults; `--set` overrides single hyperparameters.
 """
 
 from __future__ import annotations
@@ -18,10 +24,12 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
 from cql_agents import ALGORITHMS, evaluate
+from cql_agents.cli import parse_assignment
 from topo_nav_env import maze_v0, solve
 
 MAZE = {
@@ -31,74 +39,106 @@ MAZE = {
     "explore_power": 0.5,
     "explore_scale": 100.0,
 }
-MAZE_CQL = {**MAZE, "epsilon_c": 0.05}
-
-parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-parser.add_argument("--algos", default="cql,central-q")
-parser.add_argument("--seeds", type=int, default=5)
-parser.add_argument("--budget", type=float, default=2e7)
-parser.add_argument("--chunk", type=float, default=1e6)
-parser.add_argument("--defaults", action="store_true", help="library defaults, not MAZE")
-args = parser.parse_args()
-
-env = maze_v0.parallel_env()
-model = env.unwrapped.model
-q_star = solve.value_iteration(model)
-v_star = q_star[model.start_state].max()
-poses = model.decode(np.arange(model.num_states))
+MAZE_CQL = {"epsilon_c": 0.05}
+TARGET_STEPS, TARGET_RATIO, REQUIRED_FRACTION = 5_000_000, 1.5, 0.95
 
 
-class Optimal:
-    def predict(self, observations):
-        s = model.encode(np.asarray(next(iter(observations.values()))))
-        joint = model.decode_actions(int(q_star[s].argmax()))
-        return dict(zip(env.possible_agents, joint, strict=True))
+def exact_evaluation(team, model, agents) -> tuple[float, float]:
+    """(V^pi(start), success probability) of the team's `predict` policy."""
+    poses = model.decode(np.arange(model.num_states))
+
+    def choose(s: int) -> int:
+        actions = team.predict({agent: poses[s] for agent in agents})
+        return int(model.encode_actions(np.array([actions[a] for a in agents])))
+
+    policy, states = solve.tabulate_policy(model, choose)
+    start = model.start_state
+    value = solve.evaluate_policy(model, policy, states=states)[start]
+    success = solve.success_probability(model, policy, horizon=200, states=states)[start]
+    return float(value), float(success)
 
 
-optimal = evaluate(Optimal(), maze_v0.parallel_env(), episodes=1000)
-print(
-    f"V*(start) = {v_star:.4f}; the Q*-optimal policy, 1000 episodes: success "
-    f"{optimal.success_rate:.1%}, collisions {optimal.collision_rate:.1%}"
-)
+def steps_to_near_optimal(job: tuple) -> dict:
+    """One seed: the first step count with V^pi >= 0.98 V* (or None), and how it got there."""
+    name, seed, settings, budget, chunk = job
+    env = maze_v0.parallel_env()
+    model = env.unwrapped.model
+    v_star = solve.optimal_q(model)[model.start_state].max()
+    screen_env = maze_v0.parallel_env()
+    team = ALGORITHMS[name](env, seed=seed, backend="numba", **settings)
+    start = time.perf_counter()
+    result = {"algo": name, "seed": seed, "reached": None, "ratio": float("nan"), "success": None}
+    while team.num_timesteps < budget:
+        team.learn(chunk, log_interval=chunk)
+        if evaluate(team, screen_env, episodes=20).success_rate < 0.5:
+            continue
+        value, success = exact_evaluation(team, model, env.possible_agents)
+        result.update(ratio=value / v_star, success=success)
+        if value >= 0.98 * v_star:
+            result["reached"] = team.num_timesteps
+            break
+    result["steps"], result["seconds"] = team.num_timesteps, time.perf_counter() - start
+    return result
 
 
-def policy_table(team) -> np.ndarray:
-    """The joint action `predict` takes in every non-terminal joint state."""
-    table = np.zeros(model.num_states, dtype=np.int64)
-    for s in np.flatnonzero(~model.terminal):
-        obs = poses[s]
-        actions = team.predict({agent: obs for agent in env.possible_agents})
-        table[s] = model.encode_actions(np.array([actions[a] for a in env.possible_agents]))
-    return table
+def summary(name: str, steps: list[int | None], reference: float | None) -> str:
+    done = sorted(s for s in steps if s is not None)
+    if len(done) < len(steps):
+        median, worst = "-", f"never ({len(steps) - len(done)} seeds)"
+    else:
+        median, worst = f"{statistics.median(done):,.0f}", f"{max(done):,.0f}"
+    line = f"  {name:<16} median {median:>12}  worst {worst:>18}  reached {len(done)}/{len(steps)}"
+    within = sum(s is not None and s <= TARGET_STEPS for s in steps) / len(steps)
+    line += f"  within 5e6 {within:.0%}"
+    if reference is not None:
+        bound = TARGET_RATIO * reference
+        share = sum(s is not None and s <= bound for s in steps) / len(steps)
+        line += f"  within 1.5x central-q median ({bound:,.0f}) {share:.0%}"
+    return line
 
 
-results: dict[str, list[int | None]] = {}
-for name in args.algos.split(","):
-    settings = {} if args.defaults else (MAZE_CQL if name == "cql" else MAZE)
-    results[name] = []
-    for seed in range(args.seeds):
-        team = ALGORITHMS[name](maze_v0.parallel_env(), seed=seed, backend="numba", **settings)
-        start, reached, ratio = time.perf_counter(), None, float("nan")
-        while team.num_timesteps < args.budget:
-            team.learn(int(args.chunk), log_interval=int(args.chunk))
-            value = solve.evaluate_policy(model, policy_table(team))[model.start_state]
-            ratio = value / v_star
-            if ratio >= 0.98:
-                reached = team.num_timesteps
-                break
-        results[name].append(reached)
-        print(
-            f"{name:<12} seed {seed}: V^pi/V* {ratio:.3f} at {team.num_timesteps:,} steps "
-            f"({'reached' if reached else 'not reached'}; {time.perf_counter() - start:.0f} s)",
-            flush=True,
-        )
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algos", default="cql,central-q")
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--budget", type=float, default=2e7)
+    parser.add_argument("--chunk", type=float, default=5e5)
+    parser.add_argument("--jobs", type=int, default=1, help="worker processes")
+    parser.add_argument("--defaults", action="store_true", help="library defaults, not MAZE")
+    parser.add_argument("--set", action="append", default=[], type=parse_assignment)
+    args = parser.parse_args()
 
-print(
-    f"\nsteps to V^pi >= 0.98 V* (budget {args.budget:,.0f}), settings "
-    f"{'defaults' if args.defaults else 'MAZE'}:"
-)
-for name, steps in results.items():
-    done = [s for s in steps if s is not None]
-    median = f"{statistics.median(done):,.0f}" if len(done) == len(steps) else "-"
-    worst = f"{max(done):,.0f}" if len(done) == len(steps) else "never (some seeds)"
-    print(f"  {name:<12} median {median:>12}  worst {worst:>12}  reached {len(done)}/{len(steps)}")
+    model = maze_v0.parallel_env().unwrapped.model
+    optimal = solve.greedy_policy(solve.optimal_q(model))
+    success = solve.success_probability(model, optimal, horizon=200)[model.start_state]
+    print(f"V*(start) = {solve.optimal_q(model)[model.start_state].max():.4f}; the Q*-optimal")
+    print(f"policy reaches the goal without collision with probability {success:.3f}\n")
+
+    jobs, settings = [], {}
+    for name in args.algos.split(","):
+        settings[name] = {} if args.defaults else {**MAZE, **(MAZE_CQL if name == "cql" else {})}
+        settings[name].update(dict(args.set))
+        jobs += [(name, s, settings[name], args.budget, int(args.chunk)) for s in range(args.seeds)]
+    results: dict[str, list[int | None]] = {name: [] for name in settings}
+    with ProcessPoolExecutor(args.jobs) as pool:
+        for r in pool.map(steps_to_near_optimal, jobs):
+            results[r["algo"]].append(r["reached"])
+            success = "-" if r["success"] is None else f"{r['success']:.3f}"
+            print(
+                f"{r['algo']:<12} seed {r['seed']:>2}: V^pi/V* {r['ratio']:.3f}, success {success}"
+                f" at {r['steps']:,} steps ({'reached' if r['reached'] else 'not reached'};"
+                f" {r['seconds']:.0f} s)",
+                flush=True,
+            )
+    central = results.get("central-q")
+    reference = None
+    if central and all(s is not None for s in central):
+        reference = statistics.median(central)
+    print(f"\nsteps to V^pi >= 0.98 V* (budget {args.budget:,.0f}, chunks {args.chunk:,.0f}):")
+    for name, steps in results.items():
+        print(f"  settings {settings[name]}")
+        print(summary(name, steps, reference if name != "central-q" else None))
+
+
+if __name__ == "__main__":
+    main()

@@ -62,7 +62,8 @@ def parse_value(text: str) -> Any:
         return text
 
 
-def _assignment(text: str) -> tuple[str, Any]:
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``key=value`` of a ``--set`` option (the value parsed by `parse_value`)."""
     key, sep, value = text.partition("=")
     if not sep or not key.strip().isidentifier():
         raise argparse.ArgumentTypeError(f"expected key=value, got {text!r}")
@@ -74,7 +75,7 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
         "--set",
         dest="sets",
         metavar="KEY=VALUE",
-        type=_assignment,
+        type=parse_assignment,
         action="append",
         default=[],
         help="a hyperparameter or run option (repeatable), e.g. --set omega=0.7",
