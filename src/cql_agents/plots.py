@@ -106,13 +106,13 @@ def _plot_curves(world: str, runs: dict, path: Path) -> Path:
             if len(runs) == 1 or len({a for a, _ in runs}) == len(runs)
             else f"{algo} {steps:,} ({len(members)})"
         )
-        dirs = [d for d, _ in members]
+        steps_logged, bands = curves([d for d, _ in members], [column for column, _ in PANELS])
         for ax, (column, _) in zip(axes, PANELS, strict=True):
-            x, mean, low, high = curves(dirs, column)
+            mean, low, high = bands[column]
             keep = ~np.isnan(mean)
             if not keep.any():
                 continue
-            x, mean, low, high = x[keep], mean[keep], low[keep], high[keep]
+            x, mean, low, high = steps_logged[keep], mean[keep], low[keep], high[keep]
             if column == "coordination_probability":
                 low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
             style = {"marker": "o"} if len(x) < 3 else {}

@@ -163,21 +163,26 @@ def mean_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def curves(
-    run_dirs: Sequence[Path], column: str
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(steps, mean, low, high) of `column` over runs, on the steps every run logged."""
+    run_dirs: Sequence[Path], columns: Sequence[str]
+) -> tuple[np.ndarray, dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """(steps, {column: (mean, low, high)}) over runs, on the steps every run logged.
+
+    Each run's ``metrics.csv`` is read once for all `columns`.
+    """
     tables = [read_metrics(Path(d) / "metrics.csv") for d in run_dirs]
     tables = [t for t in tables if t]
     if not tables:
         empty = np.array([])
-        return empty, empty, empty, empty
+        return empty, {column: (empty, empty, empty) for column in columns}
     common = set.intersection(*({row["step"] for row in t} for t in tables))
     steps = np.array(sorted(common))
-    values = np.array(
-        [[row.get(column, math.nan) for row in t if row["step"] in common] for t in tables]
-    )
-    mean, low, high = mean_band(values)
-    return steps, mean, low, high
+    bands = {}
+    for column in columns:
+        values = np.array(
+            [[row.get(column, math.nan) for row in t if row["step"] in common] for t in tables]
+        )
+        bands[column] = mean_band(values)
+    return steps, bands
 
 
 def _fmt_steps(value: float, checked_final: bool) -> str:
