@@ -250,3 +250,20 @@ def test_ray_backend_dispatch(tmp_path, monkeypatch):
     assert calls == [(2, "auto")] and [s["run_id"] for s in summaries] == [s.run_id for s in specs]
     backends.execute(specs, tmp_path, backend="ray")  # all finished: nothing dispatched
     assert len(calls) == 1
+
+
+def test_train_sb3_is_evaluated_periodically(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    out = tmp_path / "ppo"
+    code, _, err = run(
+        capsys, "train", "--env", "grid-2x2", "--algo", "ppo-central", "--steps", "1000",
+        "--eval-interval", "250", "--out", out, "--no-progress", *TINY,
+    )  # fmt: skip
+    assert code == 0, err
+    with open(out / "metrics.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r["step"]) for r in rows] == [250, 500, 750, 1000]
+    assert all(r["eval_success_rate"] != "" for r in rows)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["coordination_checked"] == "periodic"
+    assert summary["family"] == "sb3"

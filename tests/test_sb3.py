@@ -372,3 +372,29 @@ def test_ppo_shared_reaches_joint_goal_on_grid_2x2():
 def test_dqn_central_reaches_joint_goal_on_grid_2x2():
     policy = train_sb3(grid2, "DQN", "central", total_timesteps=DQN_CENTRAL_BUDGET, seed=0)
     assert goal_rate(policy, grid2) >= 0.8
+
+
+def test_on_every_sees_the_policy_at_each_multiple_and_changes_nothing():
+    kwargs = {"n_steps": 64}
+    seen = []
+
+    def record(steps, policy):
+        obs, _ = grid2().reset(seed=0)
+        seen.append((steps, policy.predict(obs)))
+
+    with_calls = train_sb3(
+        grid2, "PPO", "shared", total_timesteps=1_200, seed=0, policy_kwargs=SMALL,
+        algo_kwargs=kwargs, every=400, on_every=record,
+    )  # fmt: skip
+    assert [steps for steps, _ in seen] == [400, 800, 1200]
+    assert all(set(actions) == {"robot_0", "robot_1"} for _, actions in seen)
+    plain = train_sb3(
+        grid2, "PPO", "shared", total_timesteps=1_200, seed=0, policy_kwargs=SMALL,
+        algo_kwargs=kwargs,
+    )  # fmt: skip
+    for x, y in zip(_parameters(with_calls), _parameters(plain), strict=True):
+        assert np.array_equal(x.numpy(), y.numpy())
+    with pytest.raises(ValueError, match="every and on_every go together"):
+        train_sb3(grid2, "PPO", "shared", total_timesteps=100, every=50)
+    with pytest.raises(ValueError, match="every must be a positive integer"):
+        train_sb3(grid2, "PPO", "shared", total_timesteps=100, every=0, on_every=record)

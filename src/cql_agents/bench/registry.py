@@ -232,8 +232,11 @@ def _sb3():
     return sb3
 
 
-def train_sb3(name: str, env_fn: Callable[[], Any], steps: int, seed: int, hyper: dict):
-    """Train SB3 baseline `name`; `hyper` keys n_envs / net_arch / anything else (algo kwargs)."""
+def train_sb3(
+    name: str, env_fn: Callable[[], Any], steps: int, seed: int, hyper: dict, **train_kwargs
+):
+    """Train SB3 baseline `name`; `hyper` keys n_envs / net_arch / anything else (algo kwargs);
+    `train_kwargs` (e.g. ``every``, ``on_every``) go to `cql_agents.sb3.train_sb3`."""
     algo, mode = SB3_ALGOS[name]
     sb3 = _sb3()
     hyper = dict(hyper)
@@ -246,7 +249,13 @@ def train_sb3(name: str, env_fn: Callable[[], Any], steps: int, seed: int, hyper
     if hyper:
         kwargs["algo_kwargs"] = hyper
     return sb3.train_sb3(
-        env_fn, algo=algo, mode=mode, total_timesteps=int(steps), seed=int(seed), **kwargs
+        env_fn,
+        algo=algo,
+        mode=mode,
+        total_timesteps=int(steps),
+        seed=int(seed),
+        **kwargs,
+        **train_kwargs,
     )
 
 

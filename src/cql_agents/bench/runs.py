@@ -12,8 +12,8 @@ options); `run_one` trains it and writes ``<out_dir>/<run_id>/``:
 
 Steps to coordination: every ``eval_interval`` steps the greedy (`predict`) policy plays
 ``eval_episodes`` episodes on a fresh copy of the world; the first step at which
-`Evaluation.coordinated(V*)` holds (success >= 99%, discounted return >= 98% of V*). SB3
-baselines are evaluated only at the end of their budget.
+`Evaluation.coordinated(V*)` holds (success >= 99%, discounted return >= 98% of V*), for the
+tabular learners and the SB3 baselines alike (SB3 through a training callback).
 
 Run options (``--set key=value`` or `RunSpec.options`): ``backend`` (python|numba, tabular
 learners), ``log_interval`` (default steps/100), ``eval_interval`` (default about steps/20, a
@@ -245,6 +245,18 @@ def train_run(spec: RunSpec, run_dir: str | Path, progress_bar: bool = False) ->
     first_coordinated: list[int] = []
     eval_time = 0.0
     start = time.perf_counter()
+
+    def evaluate_at(step: int, policy) -> dict:
+        """The periodic greedy evaluation at `step` (recorded; first coordinated step kept)."""
+        nonlocal eval_time
+        tick = time.perf_counter()
+        result = evaluate(policy, eval_env, episodes=settings["eval_episodes"], seed=EVAL_SEED)
+        eval_time += time.perf_counter() - tick
+        evaluations[step] = _eval_row(result, v_star)
+        if not first_coordinated and result.coordinated(v_star):
+            first_coordinated.append(step)
+        return evaluations[step]
+
     if family == "tabular":
         cls = registry.tabular_class(spec.algo)
         try:
@@ -268,38 +280,42 @@ def train_run(spec: RunSpec, run_dir: str | Path, progress_bar: bool = False) ->
             train_time += elapsed
             done += chunk
             if chunk == settings["eval_interval"]:
-                tick = time.perf_counter()
-                result = evaluate(
-                    model, eval_env, episodes=settings["eval_episodes"], seed=EVAL_SEED
-                )
-                eval_time += time.perf_counter() - tick
-                evaluations[done] = _eval_row(result, v_star)
-                if not first_coordinated and result.coordinated(v_star):
-                    first_coordinated.append(done)
+                evaluate_at(done, model)
             if progress:
                 progress.update(done, train_time, evaluations.get(done))
         if progress:
             progress.close()
-        previous = (0, 0.0)
-        for row in rows:
-            step = int(row["step"])
-            row["steps_per_second"] = (step - previous[0]) / max(
-                row["wall_time"] - previous[1], 1e-9
-            )
-            previous = (step, row["wall_time"])
-            row.update(evaluations.get(step, {}))
         model_file = "model.npz"
         model.save(run_dir / model_file)
         hyperparameters = dict(model.hyperparameters)
-        checked = "periodic"
     else:
-        model = registry.train_sb3(spec.algo, env_fn, spec.steps, spec.seed, hyper)
-        train_time = time.perf_counter() - start
-        rows = [{"step": spec.steps, "wall_time": train_time}]
+        rows = []
+
+        def evaluate_sb3(step: int, policy) -> None:
+            rows.append({"step": step, "wall_time": time.perf_counter() - start - eval_time})
+            evaluate_at(step, policy)
+
+        model = registry.train_sb3(
+            spec.algo,
+            env_fn,
+            spec.steps,
+            spec.seed,
+            hyper,
+            every=settings["eval_interval"],
+            on_every=evaluate_sb3,
+        )
+        train_time = time.perf_counter() - start - eval_time
+        if not rows or rows[-1]["step"] != spec.steps:
+            rows.append({"step": spec.steps, "wall_time": train_time})
         model_file = "model.zip"
         model.save(run_dir / model_file)
         hyperparameters = registry.sb3_hyperparameters(spec.algo, hyper)
-        checked = "final"
+    previous = (0, 0.0)
+    for row in rows:
+        step = int(row["step"])
+        row["steps_per_second"] = (step - previous[0]) / max(row["wall_time"] - previous[1], 1e-9)
+        previous = (step, row["wall_time"])
+        row.update(evaluations.get(step, {}))
 
     tick = time.perf_counter()
     final = evaluate(model, eval_env, episodes=settings["final_episodes"], seed=FINAL_SEED)
@@ -329,7 +345,7 @@ def train_run(spec: RunSpec, run_dir: str | Path, progress_bar: bool = False) ->
         "final_evaluation": final_dict,
         "coordinated": coordinated,
         "steps_to_coordination": steps_to_coordination,
-        "coordination_checked": checked,
+        "coordination_checked": "periodic",
         "model": model_file,
         "train_time": train_time,
         "eval_time": eval_time,

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 from stable_baselines3 import A2C, DQN, PPO
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from cql_agents.sb3.central import CentralEnv, central_observation, joint_to_actions
@@ -165,12 +166,15 @@ def train_sb3(
     torch_threads: int | None = 1,
     verbose: int = 0,
     callback: Any = None,
+    every: int | None = None,
+    on_every: Callable[[int, SB3Policy], Any] | None = None,
 ) -> SB3Policy:
     """Train SB3 `algo` in `mode` on ``env_fn()`` for `total_timesteps` environment steps.
 
     ``torch.set_num_threads(torch_threads)`` is applied first (1 by default: small networks train
     several times faster on one thread; None leaves torch's setting alone). `callback` is passed
-    to SB3's ``learn``.
+    to SB3's ``learn``. ``on_every(steps, policy)`` is called each time the environment step count
+    reaches a multiple of `every` (e.g. to evaluate the policy during training).
     """
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {sorted(ALGOS)}, got {algo!r}")
@@ -180,6 +184,10 @@ def train_sb3(
         raise ValueError(f"total_timesteps must be a positive integer, got {total_timesteps!r}")
     if total_timesteps < 1:
         raise ValueError(f"total_timesteps must be a positive integer, got {total_timesteps!r}")
+    if (every is None) != (on_every is None):
+        raise ValueError("every and on_every go together: give both or neither")
+    if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 1):
+        raise ValueError(f"every must be a positive integer, got {every!r}")
     if torch_threads is not None:
         torch.set_num_threads(int(torch_threads))
     venv = make_vec_env(env_fn, mode, n_envs=n_envs, encoder=encoder, seed=seed)
@@ -198,6 +206,27 @@ def train_sb3(
     model = ALGOS[algo](
         "MlpPolicy", venv, policy_kwargs=net, seed=seed, verbose=verbose, device="cpu", **kwargs
     )
+    policy = SB3Policy(model, algo, mode, codec)
+    if on_every is not None:
+        periodic = _Every(every, per_step, lambda steps: on_every(steps, policy))
+        callback = periodic if callback is None else [callback, periodic]
     model.learn(total_timesteps=int(total_timesteps) * per_step, callback=callback)
     venv.close()
-    return SB3Policy(model, algo, mode, codec)
+    return policy
+
+
+class _Every(BaseCallback):
+    """Calls ``fn(env_steps)`` whenever the env step count (SB3's count / `per_step`) reaches a
+    multiple of `every`."""
+
+    def __init__(self, every: int, per_step: int, fn: Callable[[int], Any]) -> None:
+        super().__init__()
+        self.every, self.per_step, self.fn = every, per_step, fn
+        self.next_call = every
+
+    def _on_step(self) -> bool:
+        steps = self.num_timesteps // self.per_step
+        while steps >= self.next_call:
+            self.fn(self.next_call)
+            self.next_call += self.every
+        return True
