@@ -212,3 +212,52 @@ def test_callback_sees_the_current_tables():
     for a, b in zip(python, compiled, strict=True):
         np.testing.assert_array_equal(a, b)
     assert not np.array_equal(python[0], python[-1])
+
+
+@pytest.mark.parametrize("cls", [CQL, IndependentQ])
+def test_counts_near_int32_and_beyond_the_schedule_tables(cls):
+    """Counts that a call could push past int32 switch the kernel to int64 (and every schedule
+    then takes the ``pow`` path): still the Python results; ordinary counts are int32."""
+    from cql_agents.fast import loop
+    from cql_agents.fast.state import pack
+
+    def make(backend):
+        team = cls(WORLDS["grid2"](), seed=4, backend=backend)
+        for learner in team.learners:
+            tables = learner.tables()
+            tables["n_sa"] = tables["n_sa"] + (2**31 - 3_000)
+            tables["n_s"] = tables["n_s"] + (2**31 - 3_000) * tables["n_sa"].shape[1]
+            learner.load_tables(tables)
+        return team
+
+    algo = loop.CQL if cls is CQL else loop.INDEPENDENT_Q
+    assert pack(cls(WORLDS["grid2"](), seed=4), algo, 10_000)["n_s"].dtype == np.int32
+    assert pack(make("python"), algo, 10_000)["n_s"].dtype == np.int64
+    python = make("python").learn(10_000, log_interval=500)
+    numba = make("numba").learn(10_000, log_interval=500)
+    assert max(python.learners[0].n_s) > 2**31
+    assert_same(snapshot(python), snapshot(numba))
+
+
+def test_env_tables_pick_the_outcome_bisect_right_picks():
+    """The head record and the full row together find `TeamNavEnv.step`'s outcome."""
+    from bisect import bisect_right
+
+    from cql_agents.fast.state import env_tables
+
+    model = WORLDS["maze"]().model
+    head, outcomes, rewards, _ = env_tables(model)
+    probs = model.next_probs.reshape(len(head[0]), -1)
+    rng = np.random.default_rng(0)
+    for key in rng.integers(len(head[0]), size=300):
+        kept = np.flatnonzero(probs[key] > 0)
+        cdf = model.next_cdf.reshape(probs.shape)[key, kept].tolist()
+        cdf[-1] = 1.0
+        for u in [*rng.random(5), cdf[0], np.nextafter(cdf[0], 0)]:
+            want = kept[min(bisect_right(cdf, u), len(kept) - 1)]
+            o = 0 if u < head[0][key] else 1 + int(np.argmax(outcomes[0][key, 1:] > u))
+            record = tuple(x[key, o] for x in outcomes)
+            assert record == tuple(x[key] for x in head) or o > 0
+            flat = model.next_states.reshape(probs.shape)
+            assert record[1] == flat[key, want]
+            assert rewards[record[2]] == model.next_rewards.reshape(probs.shape)[key, want]

@@ -5,11 +5,22 @@ logging boundary when asked to (so a Python callback can run between chunks). It
 for draw and float operation for float operation, `TeamNavEnv.step`/`reset`, the learners of
 `cql_agents.learners`, `cql_agents.bap` and the counters of `TabularTeam.learn`:
 
-- every robot ``r`` reads only its own slice ``[r]`` of the stacked arrays (its table, counters,
-  histories, stream buffer and Generator ``rngs[r]``); the env reads its own Generator and buffer;
-- histories are ring buffers in one record per state (one cache line or two):
-  ``hist[r, s] = [start, length, entries...]``, entry ``i`` (0 = oldest) at
-  ``2 + (start + i) % m``;
+- the learners' state is one record per joint state ``s`` (see `state.state_records`), every
+  robot's row side by side, so the decisions and updates at ``s`` touch a few adjacent cache
+  lines (4 for CQL on the maze, 2 for the baselines): ``q[s, r, a]`` (float64), ``n_sa[s, r, a]``
+  and ``n_s[s, r]`` (int32, int64 when a call could overflow that) and, for CQL, the history
+  ring ``hist[s, r] = [start, length, entries...]`` (the narrowest int holding the joint
+  actions), entry ``i`` (0 = oldest) at ``2 + (start + i) % m``; every robot ``r`` reads only
+  its own ``[s, r]`` rows, its stream buffer and Generator ``rngs[r]``;
+- the env reads its own Generator and buffer, and 16-byte outcome records (see
+  `state.env_tables`): ``head`` holds each (state, joint action)'s first outcome, the likeliest
+  (>= 0.81 on the maze), the rows of all of a state's joint actions adjacent; ``outcomes`` the
+  full rows, read only when the draw falls past the first;
+- the loop is bound by memory latency (the tables are larger than L2), so it asks for the next
+  state's record, head rows and optimal-action row as soon as that state is known
+  (`_prefetch`, a hint that never changes a result), and, before the joint action is known,
+  for the records of its likely next states (``iparams[I_SPECULATE]``, chosen per algorithm by
+  measurement in `state.SPECULATE`);
 - a stream buffer holds ``spos[r, 1]`` draws of which ``spos[r, 0]`` are read; it is refilled
   with the next `BLOCK` draws of the robot's Generator (``rng.random()`` one at a time, the same
   values as ``rng.random(BLOCK)``) exactly when the Python `UniformStream` would be;
@@ -24,7 +35,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 # algorithms (the learner classes of cql_agents.learners)
 CQL, JOINT_ACTION_Q, CENTRAL_Q, INDEPENDENT_Q, DISTRIBUTED_Q, HYSTERETIC_Q = range(6)
@@ -37,8 +50,10 @@ NUM_FPARAMS = 12
 # iparams
 I_ALGO, I_K, I_M, I_EPS_GLOBAL, I_CONST_ALPHA, I_NEUMAIER, I_HAS_OPTIMAL = 0, 1, 2, 3, 4, 5, 6
 I_MAX_CYCLES, I_STOP_AT_LOG, I_LOG_INTERVAL, I_JOINT = 7, 8, 9, 10
-I_BLOCK, I_ENV_BLOCK = 11, 12
-NUM_IPARAMS = 13
+I_BLOCK, I_ENV_BLOCK, I_SPECULATE = 11, 12, 13
+NUM_IPARAMS = 14
+# iparams[I_SPECULATE]: which next states' records to request before the joint action is known
+SPECULATE_NONE, SPECULATE_LAST, SPECULATE_ALL = 0, 1, 2
 # env integer state
 E_POS, E_LEN, E_STATE, E_CYCLES, E_COLLISION, E_RESET = 0, 1, 2, 3, 4, 5
 # interval counters (acc) and row columns
@@ -47,8 +62,42 @@ A_TOTAL_EPISODES, A_TIMESTEPS = 6, 7
 NUM_ACC = 8
 G_RETURNS, G_EPISODE_RETURN, G_CUMULATIVE = 0, 1, 2
 NUM_FACC = 3
+# bits of an outcome's flags (see state.env_tables)
+F_COLLISION, F_TERMINAL = 1, 2
+PREFETCH_LINES = 8  # at most this many cache lines of one table a step
 # rows of the schedule tables: value at visit count n, computed by Python (see state.py)
 S_EXPLORE, S_TEMPERATURE, S_STEP, S_EPSILON = 0, 1, 2, 3
+
+
+@intrinsic
+def _prefetch(typingctx, array, offset):
+    """Ask for the cache line holding byte `offset` of `array`'s data (``prefetcht0``: a hint,
+    never a fault, so an offset past the end is harmless)."""
+    if not isinstance(array, types.Array) or not isinstance(offset, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        data = context.make_array(signature.args[0])(context, builder, args[0]).data
+        byte = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fn = builder.module.declare_intrinsic(  # mangled by llvmlite for its LLVM version
+            "llvm.prefetch", [byte], ir.FunctionType(ir.VoidType(), [byte, i32, i32, i32])
+        )
+        address = builder.gep(builder.bitcast(data, byte), [args[1]])
+        builder.call(fn, [address, i32(0), i32(3), i32(1)])  # read, keep in all levels, data
+        return context.get_dummy_value()
+
+    return types.void(array, offset), codegen
+
+
+@njit(cache=True, _nrt=False)
+def _prefetch_range(array, start, size):
+    """Prefetch the lines holding bytes ``start .. start + size - 1`` of `array`'s data (those
+    of the first ``64 * PREFETCH_LINES`` bytes when there are more)."""
+    size = min(size, 64 * PREFETCH_LINES)
+    for offset in range(start, start + size, 64):
+        _prefetch(array, offset)
+    _prefetch(array, start + size - 1)
 
 
 @njit(cache=True, _nrt=False)
@@ -64,6 +113,20 @@ def _take(r, sbuf, spos):
         return -1.0
     spos[r, 0] = i + 1
     return sbuf[r, i]
+
+
+@njit(cache=True, _nrt=False)
+def _env_uniform(env_rng, env_buf, ienv, env_block):
+    """`TeamNavEnv._uniform`: the next buffered draw, refilled with ``env_rng.random(env_block)``
+    (one draw at a time, the same values) when the buffer is used up."""
+    i = ienv[E_POS]
+    if i == ienv[E_LEN]:
+        for j in range(env_block):
+            env_buf[j] = env_rng.random()
+        ienv[E_LEN] = env_block
+        i = 0
+    ienv[E_POS] = i + 1
+    return env_buf[i]
 
 
 @njit(cache=True, _nrt=False)
@@ -107,17 +170,17 @@ def _own_values(q, r, s, algo, own, num_own, width, vals):
     if algo == CQL or algo == JOINT_ACTION_Q:  # noqa: SIM109
         if width[r] == n:
             for b in range(n):
-                vals[b] = q[r, s, b]
+                vals[b] = q[s, r, b]
         else:  # max over each own action's group, in joint order (finite values)
             for b in range(n):
                 vals[b] = -np.inf
             for a in range(width[r]):
                 b = own[r, a]
-                if q[r, s, a] > vals[b]:
-                    vals[b] = q[r, s, a]
+                if q[s, r, a] > vals[b]:
+                    vals[b] = q[s, r, a]
     else:
         for b in range(n):
-            vals[b] = q[r, s, b]
+            vals[b] = q[s, r, b]
     return n
 
 
@@ -168,12 +231,12 @@ def _biased_play(
     sbuf, spos, positions, sample, best,
 ):  # fmt: skip
     """`cql_agents.bap.biased_play` on robot r's row and history of state s."""
-    top = q[r, s, 0]
+    top = q[s, r, 0]
     for a in range(1, width):
-        if q[r, s, a] > top:
-            top = q[r, s, a]
+        if q[s, r, a] > top:
+            top = q[s, r, a]
     threshold = top - eps
-    length = hist[r, s, 1]
+    length = np.int64(hist[s, r, 1])
     for i in range(length):
         positions[i] = i
     for i in range(k):
@@ -182,14 +245,14 @@ def _biased_play(
             return -1
         j = i + int(u * (length - i))
         positions[i], positions[j] = positions[j], positions[i]
-    start = hist[r, s, 0]
+    start = np.int64(hist[s, r, 0])
     for i in range(k):
         at = start + positions[i]
-        sample[i] = hist[r, s, 2 + (at - m if at >= m else at)]
+        sample[i] = np.int64(hist[s, r, 2 + (at - m if at >= m else at)])
     recent, recent_position = -1, -1
     for i in range(k):
         p, a = positions[i], sample[i]
-        if q[r, s, a] >= threshold and p > recent_position:
+        if q[s, r, a] >= threshold and p > recent_position:
             recent, recent_position = a, p
     if recent >= 0:
         others = rest[r, sample[0]]
@@ -205,7 +268,7 @@ def _biased_play(
     for b in range(n_own):
         score = 0
         for i in range(k):
-            if q[r, s, rest[r, sample[i]] + b * stride] >= threshold:
+            if q[s, r, rest[r, sample[i]] + b * stride] >= threshold:
                 score += 1
         if score > top_score:
             top_score, count = score, 0
@@ -224,38 +287,38 @@ def _observe(
     hysteretic, beta, sched,
 ):  # fmt: skip
     """`TabularLearner.observe` (and the hysteretic rate) on column c."""
-    n_sa[r, s, c] += 1
-    n_s[r, s] += 1
+    n_sa[s, r, c] += 1
+    n_s[s, r] += 1
     if terminated:
         target = reward
     else:
-        best = q[r, s2, 0]
+        best = q[s2, r, 0]
         for a in range(1, width):
-            if q[r, s2, a] > best:
-                best = q[r, s2, a]
+            if q[s2, r, a] > best:
+                best = q[s2, r, a]
         target = reward + gamma * best
-    delta = target - q[r, s, c]
+    delta = target - q[s, r, c]
     if hysteretic and not delta >= 0:
         rate = beta
     elif const_alpha:
         rate = alpha
-    elif n_sa[r, s, c] < sched.shape[1]:
-        rate = sched[S_STEP, n_sa[r, s, c]]
+    elif n_sa[s, r, c] < sched.shape[1]:
+        rate = sched[S_STEP, n_sa[s, r, c]]
     else:
-        rate = n_sa[r, s, c] ** -omega
-    q[r, s, c] += rate * delta
+        rate = n_sa[s, r, c] ** -omega
+    q[s, r, c] += rate * delta
 
 
 @njit(cache=True, _nrt=False)
 def _greedy_row(q, r, s, n, sbuf, spos, best):
     """`JointActionQLearner._exploit`'s arg-max over the whole joint row (no mask)."""
-    top = q[r, s, 0]
+    top = q[s, r, 0]
     for a in range(1, n):
-        if q[r, s, a] > top:
-            top = q[r, s, a]
+        if q[s, r, a] > top:
+            top = q[s, r, a]
     count = 0
     for a in range(n):
-        if q[r, s, a] == top:
+        if q[s, r, a] == top:
             best[count] = a
             count += 1
     if count == 1:
@@ -285,23 +348,23 @@ def _decide(
     u = _take(r, sbuf, spos)
     if u < 0.0:
         return -1, False
-    visits = n_s[r, s]
+    visits = n_s[s, r]
     if visits < sched.shape[1]:
         boltz = u < sched[S_EXPLORE, visits]
     else:
         boltz = u < exp_start * (1.0 + visits / exp_scale) ** -exp_power
     if not boltz:
         if algo == CQL:
-            if hist[r, s, 1] < k:
+            if hist[s, r, 1] < k:
                 boltz = True
             else:
                 if eps_global:
                     visits_min = gmin[r, 0]
                 else:
-                    visits_min = n_sa[r, s, 0]
+                    visits_min = n_sa[s, r, 0]
                     for a in range(1, width[r]):
-                        if n_sa[r, s, a] < visits_min:
-                            visits_min = n_sa[r, s, a]
+                        if n_sa[s, r, a] < visits_min:
+                            visits_min = n_sa[s, r, a]
                 if visits_min < sched.shape[1]:
                     eps = sched[S_EPSILON, visits_min]
                 else:
@@ -314,8 +377,8 @@ def _decide(
         elif algo == JOINT_ACTION_Q:
             choice = _greedy_row(q, r, s, width[r], sbuf, spos, best)
             return (-1 if choice < 0 else own[r, choice]), False
-        elif algo == DISTRIBUTED_Q and policy[r, s] >= 0:
-            return policy[r, s], False
+        elif algo == DISTRIBUTED_Q and policy[s, r] >= 0:
+            return policy[s, r], False
         else:
             n = _own_values(q, r, s, algo, own, num_own, width, vals)
             return _greedy(vals, n, r, sbuf, spos, best), False
@@ -344,7 +407,7 @@ def _refill(r, rng, sbuf, spos, saved, block):
 @njit(cache=True, _nrt=False)
 def run(
     n_steps, fparams, iparams, sched,
-    env_rows, widths, terminal, initial_cdf, optimal,
+    head, outcomes, rewards, initial_cdf, optimal,
     env_rng, env_buf, ienv,
     rngs, sbuf, spos, explored,
     q, n_sa, n_s, hist, policy, gmin,
@@ -364,14 +427,20 @@ def run(
     max_cycles, stop_at_log = iparams[I_MAX_CYCLES], iparams[I_STOP_AT_LOG] != 0
     log_interval, num_joint = iparams[I_LOG_INTERVAL], iparams[I_JOINT]
     block, env_block = iparams[I_BLOCK], iparams[I_ENV_BLOCK]
+    speculate = iparams[I_SPECULATE]
+    head_cdf, head_next, head_reward, head_flags = head
     gamma = fparams[F_GAMMA]
     omega, alpha, beta = fparams[F_OMEGA], fparams[F_ALPHA], fparams[F_BETA]
     hysteretic = algo == HYSTERETIC_Q
-    num_robots = q.shape[0]
+    num_robots = q.shape[1]
     rows = 0
     done = 0
     while done < n_steps:
         s = ienv[E_STATE]
+        if speculate == SPECULATE_ALL:  # the likely next state of every joint action
+            for j in range(num_joint):
+                guess = np.int64(head_next[s * num_joint + j])
+                _prefetch_range(q, guess * q.strides[0], q.strides[0])
         # ---------------------------------------------------------------- decisions
         for r in range(num_robots):
             saved = spos[r, 0]
@@ -386,6 +455,15 @@ def run(
                 saved = _refill(r, rngs[r], sbuf, spos, saved, block)
             actions[r] = action
             explored[r] = was_explored
+            if speculate == SPECULATE_LAST and r == num_robots - 2:
+                # all but the last robot have chosen: the likely next state of each joint
+                # action still possible, requested while the last robot decides
+                partial = s * num_joint
+                for x in range(r + 1):
+                    partial += actions[x] * team_strides[x]
+                for b in range(num_own[r + 1]):
+                    guess = np.int64(head_next[partial + b * team_strides[r + 1]])
+                    _prefetch_range(q, guess * q.strides[0], q.strides[0])
             acc[A_DECISIONS] += 1
             if not explored[r]:
                 acc[A_COORDINATED] += 1
@@ -397,26 +475,30 @@ def run(
                 joint += actions[r] * team_strides[r]
         # ---------------------------------------------------------------- env step
         key = s * num_joint + joint
-        i = ienv[E_POS]
-        if i == ienv[E_LEN]:
-            for j in range(env_block):  # env_rng.random(env_block)
-                env_buf[j] = env_rng.random()
-            ienv[E_LEN] = env_block
-            i = 0
-        ienv[E_POS] = i + 1
-        u = env_buf[i]
-        o = 0
-        w = widths[key]
-        while o < w and env_rows[key, o, 0] <= u:
-            o += 1
-        s2 = np.int64(env_rows[key, o, 1])
-        reward = env_rows[key, o, 2]
-        collision = env_rows[key, o, 3] != 0.0
+        u = _env_uniform(env_rng, env_buf, ienv, env_block)
+        if u < head_cdf[key]:  # the first outcome (the likeliest on the topo_nav worlds)
+            s2, f = np.int64(head_next[key]), head_flags[key]
+            reward = rewards[head_reward[key]]
+        else:  # bisect_right: the first outcome whose cdf exceeds u (the last kept one's is 1.0)
+            cdf, nxt, ridx, flags = outcomes
+            o = 1
+            while cdf[key, o] <= u:
+                o += 1
+            s2, f = np.int64(nxt[key, o]), flags[key, o]
+            reward = rewards[ridx[key, o]]
+        collision = (f & F_COLLISION) != 0
         ienv[E_STATE] = s2
+        # what the next step reads, requested now: s2's record, first outcomes and optimal row
+        _prefetch_range(q, s2 * q.strides[0], q.strides[0])
+        _prefetch_range(
+            head_cdf, s2 * num_joint * head_cdf.strides[0], num_joint * head_cdf.strides[0]
+        )
+        if has_optimal:
+            _prefetch_range(optimal, s2 * num_joint, num_joint)
         ienv[E_CYCLES] += 1
         ienv[E_COLLISION] = 1 if collision else 0
         ienv[E_RESET] = 0
-        terminated = terminal[s2]
+        terminated = (f & F_TERMINAL) != 0
         truncated = (not terminated) and ienv[E_CYCLES] >= max_cycles
         if has_optimal and optimal[s, joint]:
             acc[A_OPTIMAL] += 1
@@ -426,65 +508,65 @@ def run(
                 c = joint
             else:
                 c = own[r, joint]
-            if algo == CQL and eps_global and n_sa[r, s, c] == gmin[r, 0]:
+            if algo == CQL and eps_global and n_sa[s, r, c] == gmin[r, 0]:
                 gmin[r, 1] -= 1
                 if gmin[r, 1] == 0:
-                    n_sa[r, s, c] += 1
-                    low, count = n_sa[r, 0, 0], 0
-                    for x in range(n_sa.shape[1]):
+                    n_sa[s, r, c] += 1
+                    low, count = n_sa[0, r, 0], 0
+                    for x in range(n_sa.shape[0]):
                         for a in range(width[r]):
-                            v = n_sa[r, x, a]
+                            v = n_sa[x, r, a]
                             if v < low:
                                 low, count = v, 1
                             elif v == low:
                                 count += 1
-                    n_sa[r, s, c] -= 1
+                    n_sa[s, r, c] -= 1
                     gmin[r, 0], gmin[r, 1] = low, count
             if algo == DISTRIBUTED_Q:
-                n_sa[r, s, c] += 1
-                n_s[r, s] += 1
-                before = q[r, s, 0]
+                n_sa[s, r, c] += 1
+                n_s[s, r] += 1
+                before = q[s, r, 0]
                 for a in range(1, width[r]):
-                    if q[r, s, a] > before:
-                        before = q[r, s, a]
+                    if q[s, r, a] > before:
+                        before = q[s, r, a]
                 if terminated:
                     target = reward
                 else:
-                    top = q[r, s2, 0]
+                    top = q[s2, r, 0]
                     for a in range(1, width[r]):
-                        if q[r, s2, a] > top:
-                            top = q[r, s2, a]
+                        if q[s2, r, a] > top:
+                            top = q[s2, r, a]
                     target = reward + gamma * top
-                if target > q[r, s, c]:
-                    q[r, s, c] = target
-                after = q[r, s, 0]
+                if target > q[s, r, c]:
+                    q[s, r, c] = target
+                after = q[s, r, 0]
                 for a in range(1, width[r]):
-                    if q[r, s, a] > after:
-                        after = q[r, s, a]
-                if after > before or policy[r, s] < 0:
+                    if q[s, r, a] > after:
+                        after = q[s, r, a]
+                if after > before or policy[s, r] < 0:
                     for a in range(width[r]):
-                        vals[a] = q[r, s, a]
+                        vals[a] = q[s, r, a]
                     saved = spos[r, 0]
                     while True:
                         choice = _greedy(vals, width[r], r, sbuf, spos, best)
                         if choice >= 0:
                             break
                         saved = _refill(r, rngs[r], sbuf, spos, saved, block)
-                    policy[r, s] = choice
+                    policy[s, r] = choice
             else:
                 _observe(
                     q, n_sa, n_s, r, s, c, reward, s2, terminated, width[r], gamma,
                     const_alpha, alpha, omega, hysteretic, beta, sched,
                 )  # fmt: skip
             if algo == CQL:
-                start, length = hist[r, s, 0], hist[r, s, 1]
+                start, length = np.int64(hist[s, r, 0]), np.int64(hist[s, r, 1])
                 if length < m:
                     at = start + length
-                    hist[r, s, 2 + (at - m if at >= m else at)] = joint
-                    hist[r, s, 1] = length + 1
+                    hist[s, r, 2 + (at - m if at >= m else at)] = joint
+                    hist[s, r, 1] = length + 1
                 else:
-                    hist[r, s, 2 + start] = joint
-                    hist[r, s, 0] = start + 1 if start + 1 < m else 0
+                    hist[s, r, 2 + start] = joint
+                    hist[s, r, 0] = start + 1 if start + 1 < m else 0
         # ---------------------------------------------------------------- bookkeeping
         facc[G_EPISODE_RETURN] += reward
         facc[G_CUMULATIVE] += reward
@@ -498,14 +580,8 @@ def run(
             acc[A_EPISODES] += 1
             acc[A_TOTAL_EPISODES] += 1
             facc[G_EPISODE_RETURN] = 0.0
-            i = ienv[E_POS]
-            if i == ienv[E_LEN]:
-                for j in range(env_block):  # env_rng.random(env_block)
-                    env_buf[j] = env_rng.random()
-                ienv[E_LEN] = env_block
-                i = 0
-            ienv[E_POS] = i + 1
-            ienv[E_STATE] = _bisect_right(initial_cdf, env_buf[i])
+            u = _env_uniform(env_rng, env_buf, ienv, env_block)
+            ienv[E_STATE] = _bisect_right(initial_cdf, u)
             ienv[E_CYCLES] = 0
             ienv[E_COLLISION] = 0
             ienv[E_RESET] = 1

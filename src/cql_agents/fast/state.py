@@ -4,7 +4,10 @@ The conversion goes through the learners' public state: `tables()`/`load_tables(
 and `load` use) and `UniformStream.get_state()`/`set_state()`; the env's state is its Generator
 ``np_random``, the unread rest of its uniform buffer, the joint state and the step counter. After
 `learn_compiled` the learners hold ordinary Python tables again, so `predict`, `save`/`load`
-and the Python backend continue from exactly where the kernel stopped.
+and the Python backend continue from exactly where the kernel stopped. The kernel's arrays are
+laid out for it (one record per state, see `state_records` and `env_tables`), and the cyclic
+garbage collector is paused while the tables are converted (`_gc_paused`: the tens of thousands
+of small lists made no garbage, but collecting them cost more than the conversion itself).
 
 Exact equivalence with the Python loop holds because both read every random stream (one per robot,
 one for the env) in the same order and refill it in the same blocks from the same Generator, and
@@ -14,7 +17,9 @@ Boltzmann weights included: plain on 3.11, Neumaier-compensated on 3.12+).
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import gc
 import sys
 import time
 import weakref
@@ -44,6 +49,11 @@ ALGORITHM_CODES: dict[type, int] = {
 }
 PROGRESS_CHUNK = 1 << 20  # steps per kernel call when only the progress bar needs Python
 SCHEDULE_SIZE = 4096  # visit counts whose schedule values the kernel looks up instead of pow
+# which likely next states the kernel requests early, measured on the maze (CPU steps/s): CQL
+# after the first robot's choice +8% (every joint action's instead: -7%); CentralQ every joint
+# action's +15%; IndependentQ none (after the first robot's choice: +-0, every one's: -30%)
+SPECULATE = {loop.CQL: loop.SPECULATE_LAST, loop.CENTRAL_Q: loop.SPECULATE_ALL}
+RECORD_ALIGN = 64  # bytes: state records start on a cache line
 
 
 @functools.lru_cache(maxsize=16)
@@ -67,9 +77,15 @@ _ENV_TABLES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def env_tables(model) -> tuple[np.ndarray, ...]:
-    """Per row ``s * J + a``: the outcomes of positive probability first, as `TeamNavEnv.step`
-    reads them (cdf with the last kept outcome at exactly 1), their count, the terminal flags,
-    and the initial cdf of `reset`."""
+    """The model as `TeamNavEnv.step` and `reset` read it: ``(head, outcomes, rewards, initial)``.
+
+    Per row ``s * J + a`` the outcomes of positive probability come first (in the model's order)
+    as 16-byte records viewed as four arrays: cdf (the last kept one at exactly 1, so a scan for
+    the first ``cdf > u`` with ``u < 1`` stops there without a width), next state, index into the
+    sorted distinct `rewards`, flags (collision, next state terminal). ``outcomes`` holds the
+    rows, ``head`` every row's first outcome in a buffer of its own, so that the first outcomes
+    of all of a state's joint actions share a few cache lines; `initial` is the cdf of `reset`.
+    """
     cached = _ENV_TABLES.get(model)
     if cached is not None:
         return cached
@@ -79,31 +95,59 @@ def env_tables(model) -> tuple[np.ndarray, ...]:
 
     def take(values: np.ndarray) -> np.ndarray:
         flat = values.reshape(-1, num_outcomes)
-        return np.ascontiguousarray(np.take_along_axis(flat, order, axis=1))
+        return np.take_along_axis(flat, order, axis=1)
 
     cdf = take(model.next_cdf).astype(np.float64)
-    widths = (probs > 0).sum(axis=1).astype(np.int64)
+    widths = (probs > 0).sum(axis=1)
     cdf[np.arange(len(widths)), widths - 1] = 1.0
+    cdf[np.arange(num_outcomes) >= widths[:, None]] = 2.0  # never read (beyond the last kept)
+    next_states = take(model.next_states)
+    if next_states.max(initial=0) >= 2**31:
+        raise ValueError("backend='numba' needs fewer than 2**31 joint states")
+    rewards, index = np.unique(take(model.next_rewards).astype(np.float64), return_inverse=True)
+    flags = take(model.next_collisions).astype(np.uint8) * loop.F_COLLISION
+    flags |= np.asarray(model.terminal, dtype=np.uint8)[next_states] * loop.F_TERMINAL
+    wide = len(rewards) > 2**16  # then 24-byte records with a 4-byte index
+    values = (cdf, next_states, index.reshape(cdf.shape), flags)
+    outcomes = _outcome_views(_aligned((*cdf.shape, 24 if wide else 16)), wide)
+    head = _outcome_views(_aligned((len(cdf), 24 if wide else 16)), wide)
+    for full, first, value in zip(outcomes, head, values, strict=True):
+        full[...] = value
+        first[...] = value[:, 0]
     initial = np.cumsum(model.initial).astype(np.float64)
     initial[-1] = 1.0
-    # one record per outcome, (cdf, next state, reward, collision), so a step reads one place
-    rows = np.stack(
-        [
-            cdf,
-            take(model.next_states).astype(np.float64),  # exact: states < 2**53
-            take(model.next_rewards).astype(np.float64),
-            take(model.next_collisions).astype(np.float64),
-        ],
-        axis=-1,
-    )
-    cached = (
-        np.ascontiguousarray(rows),
-        widths,
-        np.ascontiguousarray(model.terminal, dtype=np.bool_),
-        initial,
-    )
+    cached = (head, outcomes, rewards, initial)
     _ENV_TABLES[model] = cached
     return cached
+
+
+def _outcome_views(record: np.ndarray, wide: bool) -> tuple[np.ndarray, ...]:
+    """cdf (f8), next state (i4), reward index (u2, or u4 when `wide`) and flags (u1) of
+    outcome records (the last axis: 16 or 24 bytes)."""
+    return (
+        _field(record, 0, np.float64),
+        _field(record, 8, np.int32),
+        _field(record, 12, np.uint32 if wide else np.uint16),
+        _field(record, 16 if wide else 14, np.uint8),
+    )
+
+
+def _aligned(shape: tuple[int, ...]) -> np.ndarray:
+    """Zeroed bytes of `shape` starting on a cache line (64 bytes)."""
+    size = int(np.prod(shape))
+    raw = np.zeros(size + 64, dtype=np.uint8)
+    skip = -raw.ctypes.data % 64
+    return raw[skip : skip + size].reshape(shape)
+
+
+def _field(record: np.ndarray, offset: int, dtype, shape: tuple[int, ...] = ()) -> np.ndarray:
+    """A view of `dtype` values of `shape` at byte `offset` of every record (the last axis)."""
+    count = int(np.prod(shape))
+    size = np.dtype(dtype).itemsize * count
+    view = record[..., offset : offset + size].view(dtype)
+    view = view.reshape(record.shape[:-1] + shape)  # splits the last axis: never a copy
+    assert np.shares_memory(view, record)
+    return view
 
 
 def check_env(team) -> Any:
@@ -156,34 +200,73 @@ def _algorithm(team) -> int:
     return code
 
 
-def pack(team, algo: int) -> dict[str, Any]:
-    """The learners' tables, histories, counters and streams as stacked per-robot arrays."""
+def _small_int(largest: int) -> type:
+    """The narrowest signed integer type holding ``0..largest``."""
+    for kind in (np.int8, np.int16, np.int32):
+        if largest <= np.iinfo(kind).max:
+            return kind
+    return np.int64
+
+
+def state_records(num_states: int, num_robots: int, width: int, m: int, counts, history):
+    """One record per state holding every robot's row: q, n(s, a), n(s) and, for CQL
+    (`history` a type), the history ring ``[start, length, entries...]``, so that the
+    decisions and updates at a state touch a few adjacent cache lines. Returns the views
+    ``q[s, r, a]``, ``n_sa[s, r, a]``, ``n_s[s, r]``, ``hist[s, r, i]`` (a stub without history:
+    the kernel then never reads it)."""
+    fields = [
+        ("q", np.float64, (num_robots, width)),
+        ("n_sa", counts, (num_robots, width)),
+        ("n_s", counts, (num_robots,)),
+    ]
+    if history is not None:
+        fields.append(("hist", history, (num_robots, m + 2)))
+    offsets, size = [], 0
+    for _, kind, shape in fields:
+        itemsize = np.dtype(kind).itemsize
+        size += -size % itemsize
+        offsets.append(size)
+        size += itemsize * int(np.prod(shape))
+    size += -size % RECORD_ALIGN
+    record = _aligned((num_states, size))
+    views = {
+        name: _field(record, offset, kind, shape)
+        for (name, kind, shape), offset in zip(fields, offsets, strict=True)
+    }
+    if history is None:  # the same array type as a real history (one compiled kernel)
+        views["hist"] = _field(_aligned((2, 8)), 0, np.int8, (1, 3))
+    return views["q"], views["n_sa"], views["n_s"], views["hist"]
+
+
+def pack(team, algo: int, total_timesteps: int = 0) -> dict[str, Any]:
+    """The learners' tables, histories, counters and streams as per-state records and
+    stacked per-robot arrays."""
     learners = team.learners
-    tables = [learner.tables() for learner in learners]
+    with _gc_paused():
+        tables = [learner.tables() for learner in learners]
     num_robots = len(learners)
     num_states = tables[0]["q"].shape[0]
     width = np.array([t["q"].shape[1] for t in tables], dtype=np.int64)
     max_width = int(width.max())
     num_joint = learners[0].num_joint
-    q = np.zeros((num_robots, num_states, max_width))
-    n_sa = np.zeros((num_robots, num_states, max_width), dtype=np.int64)
-    n_s = np.zeros((num_robots, num_states), dtype=np.int64)
+    # a count grows by at most one a step: int32 unless this call could overflow it
+    largest = max(int(t[key].max(initial=0)) for t in tables for key in ("n_sa", "n_s"))
+    counts = np.int32 if largest + total_timesteps < 2**31 else np.int64
     m = learners[0].m if algo == loop.CQL else 1
-    hist = np.full((num_robots, num_states, m + 2), -1, dtype=np.int64)  # [start, length, ...]
-    hist[:, :, 0] = 0
-    hist[:, :, 1] = 0
-    policy = np.full((num_robots, num_states), -1, dtype=np.int64)
+    history = _small_int(max(m, num_joint - 1)) if algo == loop.CQL else None
+    q, n_sa, n_s, hist = state_records(num_states, num_robots, max_width, m, counts, history)
+    policy = np.full((num_states, num_robots), -1, dtype=np.int64)
     gmin = np.zeros((num_robots, 2), dtype=np.int64)
     for r, t in enumerate(tables):
-        q[r, :, : width[r]] = t["q"]
-        n_sa[r, :, : width[r]] = t["n_sa"]
-        n_s[r] = t["n_s"]
+        q[:, r, : width[r]] = t["q"]
+        n_sa[:, r, : width[r]] = t["n_sa"]
+        n_s[:, r] = t["n_s"]
         if "history" in t:
-            hist[r, :, 2:] = t["history"]
-            hist[r, :, 1] = (t["history"] >= 0).sum(axis=1)
+            hist[:, r, 2:] = t["history"]
+            hist[:, r, 1] = (t["history"] >= 0).sum(axis=1)
             gmin[r] = t["global_min"]
         if "policy" in t:
-            policy[r] = t["policy"]
+            policy[:, r] = t["policy"]
     rests = [learner.stream.get_state()["rest"] for learner in learners]
     # room for a refill after the draws of an unfinished decision (at most k + 2 of them)
     k = learners[0].k if algo == loop.CQL else 1
@@ -219,23 +302,24 @@ def unpack(team, algo: int, arrays: dict[str, Any]) -> None:
     m = arrays["m"]
     ordered = None
     if algo == loop.CQL:
-        hist = arrays["hist"]
+        hist = arrays["hist"].astype(np.int64)
         start, length = hist[..., :1], hist[..., 1:2]
         ordered = np.take_along_axis(hist[..., 2:], (start + np.arange(m)) % m, axis=2)
         ordered[np.arange(m) >= length] = -1
     for r, learner in enumerate(team.learners):
         w = int(arrays["width"][r])
         tables = {
-            "q": arrays["q"][r, :, :w],
-            "n_sa": arrays["n_sa"][r, :, :w],
-            "n_s": arrays["n_s"][r],
+            "q": arrays["q"][:, r, :w],
+            "n_sa": arrays["n_sa"][:, r, :w],
+            "n_s": arrays["n_s"][:, r],
         }
         if ordered is not None:
-            tables["history"] = ordered[r]
+            tables["history"] = ordered[:, r]
             tables["global_min"] = arrays["gmin"][r]
         if algo == loop.DISTRIBUTED_Q:
-            tables["policy"] = arrays["policy"][r]
-        learner.load_tables(tables)
+            tables["policy"] = arrays["policy"][:, r]
+        with _gc_paused():  # the new tables are many small lists: no collection per thousand
+            learner.load_tables(tables)
         learner.explored = bool(arrays["explored"][r])
         pos, length = arrays["spos"][r]
         rng = learner.stream.rng
@@ -245,6 +329,19 @@ def unpack(team, algo: int, arrays: dict[str, Any]) -> None:
                 "rest": arrays["sbuf"][r, pos:length].tolist(),
             }
         )
+
+
+@contextlib.contextmanager
+def _gc_paused():
+    """No cyclic garbage collection inside: converting the tables allocates tens of thousands
+    of lists (none cyclic), and the collections they trigger cost more than the conversion."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def _params(team, algo: int, optimal_known: bool, log_interval: int, env, arrays) -> tuple:
@@ -284,6 +381,7 @@ def _params(team, algo: int, optimal_known: bool, log_interval: int, env, arrays
     iparams[loop.I_LOG_INTERVAL] = log_interval
     iparams[loop.I_JOINT] = arrays["num_joint"]
     iparams[loop.I_BLOCK], iparams[loop.I_ENV_BLOCK] = BLOCK, ENV_BLOCK
+    iparams[loop.I_SPECULATE] = SPECULATE.get(algo, loop.SPECULATE_NONE)
     return fparams, iparams
 
 
@@ -313,7 +411,7 @@ def learn_compiled(
         raise NotImplementedError("backend='numba' does not support action masks")
     total_timesteps, log_interval = int(total_timesteps), int(log_interval)
 
-    arrays = pack(team, algo)
+    arrays = pack(team, algo, total_timesteps)
     fparams, iparams = _params(team, algo, team._optimal is not None, log_interval, env, arrays)
     tables = env_tables(model)
     optimal = np.ascontiguousarray(team._optimal, dtype=np.bool_)
