@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from itertools import chain, repeat
 from operator import itemgetter
 
 import numpy as np
@@ -229,20 +230,21 @@ class CoordinatedQLearner(TabularLearner):
 
     def tables(self) -> dict[str, np.ndarray]:
         out = super().tables()
+        lengths = np.fromiter(map(len, self.history), dtype=np.int64, count=len(self.history))
+        flat = np.fromiter(chain.from_iterable(self.history), dtype=np.int64, count=lengths.sum())
         hist = np.full((len(self.history), self.m), -1, dtype=np.int64)
-        for s, h in enumerate(self.history):
-            hist[s, : len(h)] = list(h)
+        hist[np.arange(self.m) < lengths[:, None]] = flat  # row by row, oldest entry first
         out["history"] = hist
         out["global_min"] = np.array([self._global_min, self._at_global_min], dtype=np.int64)
         return out
 
     def load_tables(self, tables: dict[str, np.ndarray]) -> None:
         super().load_tables(tables)
-        m = self.m
-        self.history = [
-            deque(row if row[-1] >= 0 else [a for a in row if a >= 0], maxlen=m)
-            for row in np.asarray(tables["history"]).tolist()
-        ]
+        hist = np.asarray(tables["history"])
+        rows = hist.tolist()
+        self.history = list(map(deque, rows, repeat(self.m)))
+        for s in np.flatnonzero(hist[:, -1] < 0).tolist():  # not full: the entries >= 0
+            self.history[s] = deque([a for a in rows[s] if a >= 0], maxlen=self.m)
         self._global_min, self._at_global_min = (int(x) for x in tables["global_min"])
 
 
