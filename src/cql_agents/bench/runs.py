@@ -246,7 +246,7 @@ def train_run(spec: RunSpec, run_dir: str | Path, progress_bar: bool = False) ->
     eval_time = 0.0
     start = time.perf_counter()
 
-    def evaluate_at(step: int, policy) -> dict:
+    def evaluate_at(step: int, policy) -> None:
         """The periodic greedy evaluation at `step` (recorded; first coordinated step kept)."""
         nonlocal eval_time
         tick = time.perf_counter()
@@ -255,7 +255,6 @@ def train_run(spec: RunSpec, run_dir: str | Path, progress_bar: bool = False) ->
         evaluations[step] = _eval_row(result, v_star)
         if not first_coordinated and result.coordinated(v_star):
             first_coordinated.append(step)
-        return evaluations[step]
 
     if family == "tabular":
         cls = registry.tabular_class(spec.algo)
