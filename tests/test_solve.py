@@ -195,6 +195,8 @@ def test_tabulate_policy_visits_only_reachable_states(solved_maze):
     ]
     assert set(successors.tolist()) <= set(states.tolist())
     assert solve.tabulate_policy(model, lambda s: int(greedy[s]), max_states=100) is None
+    with pytest.raises(ValueError, match=r"returned 9, not a joint action in 0\.\.8"):
+        solve.tabulate_policy(model, lambda s: 9)
 
 
 def test_evaluate_policy_on_a_closed_set_equals_the_full_evaluation(solved_maze):

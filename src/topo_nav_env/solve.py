@@ -143,7 +143,12 @@ def tabulate_policy(
         s = stack.pop()
         if model.terminal[s]:
             continue
-        a = policy[s] = choose(s)
+        a = choose(s)
+        if not 0 <= a < model.num_joint_actions:
+            raise ValueError(
+                f"choose({s}) returned {a!r}, not a joint action in 0..{model.num_joint_actions - 1}"
+            )
+        policy[s] = a
         for s2 in model.next_states[s, a][model.next_probs[s, a] > 0].tolist():
             if s2 not in seen:
                 seen.add(s2)
