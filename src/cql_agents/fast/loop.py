@@ -26,6 +26,9 @@ for draw and float operation for float operation, `TeamNavEnv.step`/`reset`, the
   values as ``rng.random(BLOCK)``) exactly when the Python `UniformStream` would be;
 - schedules at visit counts below ``sched.shape[1]`` are looked up in tables the schedule objects
   computed (see `state.schedule_tables`), larger counts use the same ``pow`` expression;
+- `_decide`, `_biased_play` and `_observe` are inlined by numba itself (``inline="always"``, at
+  the Numba IR level, before LLVM): measured on the maze, CQL +30% CPU steps/s, IndependentQ
+  +50%, CentralQ +60%, compiling ~1 s longer;
 - every function is compiled with ``_nrt=False``: no reference counting in the loop (it was a
   third of the run time), so nothing here allocates; the caller passes the scratch arrays.
 """
@@ -225,7 +228,7 @@ def _boltzmann(vals, n, tau, neumaier, r, sbuf, spos, weights):
     return n - 1
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def _biased_play(
     q, r, s, eps, hist, k, m, own, rest, stride, n_own, width,
     sbuf, spos, positions, sample, best,
@@ -281,7 +284,7 @@ def _biased_play(
     return -1 if u < 0.0 else best[int(u * count)]
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def _observe(
     q, n_sa, n_s, r, s, c, reward, s2, terminated, width, gamma, const_alpha, alpha, omega,
     hysteretic, beta, sched,
@@ -327,7 +330,7 @@ def _greedy_row(q, r, s, n, sbuf, spos, best):
     return -1 if u < 0.0 else best[int(u * count)]
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def _decide(
     fparams, iparams, sched, r, s, q, n_sa, n_s, hist, policy, gmin, own, rest, stride,
     num_own, width, sbuf, spos, vals, weights, positions, sample, best,

@@ -49,7 +49,8 @@ ALGORITHM_CODES: dict[type, int] = {
 }
 PROGRESS_CHUNK = 1 << 20  # steps per kernel call when only the progress bar needs Python
 SCHEDULE_SIZE = 4096  # visit counts whose schedule values the kernel looks up instead of pow
-# which likely next states the kernel requests early, measured on the maze (CPU steps/s): CQL
+# which likely next states the kernel requests early, measured on the maze (CPU steps/s, before
+# the decisions were inlined; not re-measured since): CQL
 # after the first robot's choice +8% (every joint action's instead: -7%); CentralQ every joint
 # action's +15%; IndependentQ none (after the first robot's choice: +-0, every one's: -30%)
 SPECULATE = {loop.CQL: loop.SPECULATE_LAST, loop.CENTRAL_Q: loop.SPECULATE_ALL}
