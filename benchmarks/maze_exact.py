@@ -43,9 +43,9 @@ MAZE_CQL = {"epsilon_c": 0.05}
 TARGET_STEPS, TARGET_RATIO, REQUIRED_FRACTION = 5_000_000, 1.5, 0.95
 
 
-def exact_evaluation(team, model, agents) -> tuple[float, float]:
-    """(V^pi(start), success probability) of the team's `predict` policy."""
-    poses = model.decode(np.arange(model.num_states))
+def exact_evaluation(team, model, agents, poses: np.ndarray) -> tuple[float, float]:
+    """(V^pi(start), success probability) of the team's `predict` policy (`poses`: every joint
+    state's decoded poses)."""
 
     def choose(s: int) -> int:
         actions = team.predict({agent: poses[s] for agent in agents})
@@ -65,6 +65,7 @@ def steps_to_near_optimal(job: tuple) -> dict:
     model = env.unwrapped.model
     v_star = solve.optimal_q(model)[model.start_state].max()
     screen_env = maze_v0.parallel_env()
+    poses = model.decode(np.arange(model.num_states))
     team = ALGORITHMS[name](env, seed=seed, backend="numba", **settings)
     start = time.perf_counter()
     result = {"algo": name, "seed": seed, "reached": None, "ratio": float("nan"), "success": None}
@@ -72,7 +73,7 @@ def steps_to_near_optimal(job: tuple) -> dict:
         team.learn(chunk, log_interval=chunk)
         if evaluate(team, screen_env, episodes=20).success_rate < 0.5:
             continue
-        value, success = exact_evaluation(team, model, env.possible_agents)
+        value, success = exact_evaluation(team, model, env.possible_agents, poses)
         result.update(ratio=value / v_star, success=success)
         if value >= 0.98 * v_star:
             result["reached"] = team.num_timesteps
