@@ -91,13 +91,23 @@ def evaluate_policy(
         )
     rewards = (probs * model.rewards).sum(axis=1)
     rewards[model.terminal] = 0.0
-    values = np.zeros(model.num_states)
-    for _ in range(max_iter):
+
+    def backup(values: np.ndarray) -> np.ndarray:
         new_values = rewards + model.gamma * (probs * model.expected_next(values)).sum(axis=1)
         new_values[model.terminal] = 0.0
+        return new_values
+
+    return _fixed_point(backup, model.num_states, model.gamma, tol, max_iter)
+
+
+def _fixed_point(backup, size: int, gamma: float, tol: float, max_iter: int) -> np.ndarray:
+    """Iterate the policy-evaluation `backup` from zeros until the error bound is below `tol`."""
+    values = np.zeros(size)
+    for _ in range(max_iter):
+        new_values = backup(values)
         delta = float(np.abs(new_values - values).max())
         values = new_values
-        if _converged(delta, model.gamma, tol):
+        if _converged(delta, gamma, tol):
             return values
     raise RuntimeError(f"policy evaluation did not converge to tol={tol} in {max_iter} iterations")
 
@@ -106,16 +116,13 @@ def _evaluate_on(model, policy, states, tol: float, max_iter: int) -> np.ndarray
     states, successors, probs, _ = _policy_chain(model, policy, states)
     actions = policy[states]
     rewards = (probs * model.next_rewards[states, actions]).sum(axis=1)
-    values = np.zeros(len(states))
-    for _ in range(max_iter):
-        new_values = rewards + model.gamma * (probs * values[successors]).sum(axis=1)
-        delta = float(np.abs(new_values - values).max())
-        values = new_values
-        if _converged(delta, model.gamma, tol):
-            out = np.full(model.num_states, np.nan)
-            out[states] = values
-            return out
-    raise RuntimeError(f"policy evaluation did not converge to tol={tol} in {max_iter} iterations")
+
+    def backup(values: np.ndarray) -> np.ndarray:
+        return rewards + model.gamma * (probs * values[successors]).sum(axis=1)
+
+    out = np.full(model.num_states, np.nan)
+    out[states] = _fixed_point(backup, len(states), model.gamma, tol, max_iter)
+    return out
 
 
 def greedy_policy(q: np.ndarray) -> np.ndarray:
