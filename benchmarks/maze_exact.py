@@ -1,7 +1,7 @@
 """Steps to a near-optimal policy on the maze, measured exactly (numba backend), over seeds.
 
-    python benchmarks/maze_exact.py [--algos cql,central-q] [--seeds 20] [--budget 2e7]
-        [--chunk 5e5] [--jobs 2] [--defaults] [--set q_init=12 ...]
+    python benchmarks/maze_exact.py [--algos cql,central-q] [--seeds 20] [--budget 1e7]
+        [--chunk 2.5e5] [--jobs 2] [--set q_init=12 ...]
 
 Each seed learns in chunks. After each chunk the `predict` policy is screened with 20 Monte-Carlo
 episodes (skipped while fewer than half reach the goal without collision, far from the criterion)
@@ -15,8 +15,9 @@ without collision with probability 0.906 (printed below), so the grids' "success
 reach for a near-optimal policy there. The success probability of each policy is printed.
 
 Targets (issue 3): CQL within 1.5x the steps CentralQ needs (its median here) and within 5*10^6,
-in >= 95% of 20 seeds. By default the runs use the maze settings `MAZE`; `--defaults` uses the
-library defaults; `--set` overrides single hyperparameters.
+in >= 95% of 20 seeds, with the library's default hyperparameters; `--set` overrides single
+ones (e.g. `--set replay=0 --set tie_break=uniform` for the paper's online learning and
+uniform tie-breaking).
 """
 
 from __future__ import annotations
@@ -32,14 +33,6 @@ from cql_agents import ALGORITHMS, evaluate
 from cql_agents.cli import parse_assignment
 from topo_nav_env import maze_v0, solve
 
-MAZE = {
-    "q_init": 10.0,
-    "omega": 0.51,
-    "temperature_power": 0.0,
-    "explore_power": 0.5,
-    "explore_scale": 100.0,
-}
-MAZE_CQL = {"epsilon_c": 0.05}
 TARGET_STEPS, TARGET_RATIO, REQUIRED_FRACTION = 5_000_000, 1.5, 0.95
 
 
@@ -102,10 +95,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algos", default="cql,central-q")
     parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--budget", type=float, default=2e7)
-    parser.add_argument("--chunk", type=float, default=5e5)
+    parser.add_argument("--budget", type=float, default=1e7)
+    parser.add_argument("--chunk", type=float, default=2.5e5)
     parser.add_argument("--jobs", type=int, default=1, help="worker processes")
-    parser.add_argument("--defaults", action="store_true", help="library defaults, not MAZE")
     parser.add_argument("--set", action="append", default=[], type=parse_assignment)
     args = parser.parse_args()
 
@@ -117,8 +109,7 @@ def main() -> None:
 
     jobs, settings = [], {}
     for name in args.algos.split(","):
-        settings[name] = {} if args.defaults else {**MAZE, **(MAZE_CQL if name == "cql" else {})}
-        settings[name].update(dict(args.set))
+        settings[name] = dict(args.set)
         jobs += [(name, s, settings[name], args.budget, int(args.chunk)) for s in range(args.seeds)]
     results: dict[str, list[int | None]] = {name: [] for name in settings}
     with ProcessPoolExecutor(args.jobs) as pool:

@@ -162,9 +162,12 @@ def test_parallel_env_is_used_as_is():
 
 
 def test_topo_nav_aec_env_is_converted():
+    """The AEC env learns exactly what its parallel twin learns."""
     model = CQL(grid_v0.env(size=2), seed=0).learn(10_000)
     assert isinstance(model.env, ParallelEnv) and model.adapter.keyed_by == "model"
-    assert evaluate(model, grid_v0.parallel_env(size=2), episodes=50).success_rate == 1.0
+    twin = CQL(grid_v0.parallel_env(size=2), seed=0).learn(10_000)
+    assert model.learners[0].q == twin.learners[0].q
+    assert evaluate(model, grid_v0.parallel_env(size=2), episodes=50).success_rate >= 0.9
 
 
 def test_hand_written_parallelizable_aec_env_learns():

@@ -144,7 +144,8 @@ def test_biased_rule_respects_allowed_actions():
 def test_epsilon_widens_the_virtual_game():
     # (1, 1) pays 9.5 < 10: with epsilon = 1 it is in the virtual game, so a history of (1, 1)
     # is kept; with epsilon = 0 the virtual game pays only on (0, 0), every own action scores 0
-    # against the sample and the tie is broken at random.
+    # against the sample, and the tie goes to the own part of (0, 0) ("value") or is broken at
+    # random ("uniform").
     payoff = np.array([[10, 0], [0, 9.5]], float)
     own, rest, stride = player_views((2, 2))[0]
     row = payoff.ravel().tolist()
@@ -155,8 +156,28 @@ def test_epsilon_widens_the_virtual_game():
         for _ in range(50)
     )
     picks = {
-        biased_play(row, 0.0, history, 3, own, rest, stride, range(2), stream) for _ in range(50)
+        biased_play(row, 0.0, history, 3, own, rest, stride, range(2), stream, "value")
+        for _ in range(50)
     }
+    assert picks == {0}
+    picks = {
+        biased_play(row, 0.0, history, 3, own, rest, stride, range(2), stream, "uniform")
+        for _ in range(50)
+    }
+    assert picks == {0, 1}
+
+
+def test_best_response_breaks_ties_by_value_first():
+    # others sampled at 2 only: own actions 0 and 1 both score 1 (threshold 4); own action 1
+    # belongs to the row's best joint action (1, 0) = 9, so it wins without a draw
+    (own, rest, stride) = player_views((3, 3))[0]
+    row = [0, 0, 5, 9, 0, 5, 0, 0, 0]
+    stream = UniformStream(np.random.default_rng(0))
+    before = stream.rng.bit_generator.state, stream.position
+    assert best_response(row, 4.0, [2, 2, 2], rest, stride, range(3), stream, own) == 1
+    assert (stream.rng.bit_generator.state, stream.position) == before
+    # uniformly (no `own`), both tied actions come up
+    picks = {best_response(row, 4.0, [2, 2, 2], rest, stride, range(3), stream) for _ in range(40)}
     assert picks == {0, 1}
 
 

@@ -28,6 +28,7 @@ def env():
         ({"epsilon_p": 0.7}, r"epsilon_p must be in \(0, 0\.5\)"),
         ({"epsilon_c": -0.1}, r"epsilon_c must be >= 0"),
         ({"epsilon_scope": "pair"}, r"epsilon_scope must be 'state' or 'global'"),
+        ({"tie_break": "random"}, r"tie_break must be one of \('value', 'uniform'\), got 'random'"),
     ],
 )
 def test_cql_parameters(env, kwargs, match):
@@ -66,6 +67,10 @@ COMMON = [
     ({"temperature_scale": -2.0}, r"temperature_scale must be > 0"),
     ({"temperature_power": -0.5}, r"temperature_power must be >= 0"),
     ({"backend": "cuda"}, r"backend must be one of \('python', 'numba'\), got 'cuda'"),
+    ({"replay": -1}, r"replay must be an integer >= 0, got -1"),
+    ({"replay": 1.5}, r"replay must be an integer >= 0, got 1\.5"),
+    ({"replay": True}, r"replay must be an integer >= 0, got True"),
+    ({"buffer_size": 0}, r"buffer_size must be an integer >= 1, got 0"),
 ]
 
 
@@ -111,3 +116,10 @@ def test_predict_observation_outside_space(env, bad):
     observations, _ = env.reset(seed=0)
     with pytest.raises(ValueError, match=r"observation of robot_1 is outside MultiDiscrete"):
         model.predict({**observations, "robot_1": bad})
+
+
+def test_distributed_q_refuses_replay(env):
+    with pytest.raises(
+        ValueError, match=r"replay must be 0 for DistributedQ \(a max update\), got 2"
+    ):
+        ALGORITHMS["distributed-q"](env, replay=2)

@@ -261,3 +261,21 @@ def test_env_tables_pick_the_outcome_bisect_right_picks():
             flat = model.next_states.reshape(probs.shape)
             assert record[1] == flat[key, want]
             assert rewards[record[2]] == model.next_rewards.reshape(probs.shape)[key, want]
+
+
+REPLAY_CASES = [
+    (CQL, {"replay": 3, "buffer_size": 700}),
+    (IndependentQ, {"replay": 3, "buffer_size": 700}),
+    (CQL, {"replay": 0}),
+    (CQL, {"tie_break": "uniform"}),
+]
+
+
+@pytest.mark.parametrize(("cls", "settings"), REPLAY_CASES, ids=lambda x: str(x))
+def test_replay_and_tie_break_identical_to_python(cls, settings):
+    """The ring wraps (700 slots, 6,000 steps) inside a call and across two calls."""
+    teams = []
+    for backend in ("python", "numba"):
+        team = cls(WORLDS["maze"](), seed=3, backend=backend, **settings)
+        teams.append(team.learn(4_000, log_interval=500).learn(2_000, log_interval=500))
+    assert_same(snapshot(teams[0]), snapshot(teams[1]))

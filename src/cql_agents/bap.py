@@ -28,10 +28,13 @@ def best_response(
     stride: int,
     allowed: Sequence[int],
     uniform: Callable[[], float],
+    own: Sequence[int] | None = None,
 ) -> int:
     """Own action maximising the virtual payoff against the sample's other components.
 
-    ``EP(b) = #{a in sample : row[rest[a] + b * stride] >= threshold}``; ties broken uniformly.
+    ``EP(b) = #{a in sample : row[rest[a] + b * stride] >= threshold}``. With `own` (each joint
+    action's own component), ties go to the own actions of the best joint action in the row,
+    ``max_a {row[a] : own[a] = b}``; the remaining ties are broken uniformly.
     """
     others = [rest[a] for a in sample]
     best: list[int] = []
@@ -46,6 +49,10 @@ def best_response(
             top, best = score, [b]
         elif score == top:
             best.append(b)
+    if own is not None and len(best) > 1:
+        values = [max(q for q, o in zip(row, own, strict=True) if o == b) for b in best]
+        top_value = max(values)
+        best = [b for b, v in zip(best, values, strict=True) if v == top_value]
     return best[0] if len(best) == 1 else best[int(uniform() * len(best))]
 
 
@@ -59,8 +66,10 @@ def biased_play(
     stride: int,
     allowed: Sequence[int],
     uniform: Callable[[], float],
+    tie_break: str = "value",
 ) -> int:
-    """One BAP decision of robot k in a state (see docs/algorithm.md, steps 1-5).
+    """One BAP decision of robot k in a state (see docs/algorithm.md, steps 1-5); the best
+    response breaks ties by value first (`tie_break="value"`) or uniformly (`"uniform"`).
 
     The K-sample is `sample_without_replacement` inlined (the same draws in the same order).
     """
@@ -86,4 +95,5 @@ def biased_play(
         else:
             if own[recent] in allowed:
                 return own[recent]
-    return best_response(row, threshold, sample, rest, stride, allowed, uniform)
+    by_value = own if tie_break == "value" else None
+    return best_response(row, threshold, sample, rest, stride, allowed, uniform, by_value)

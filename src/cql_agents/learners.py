@@ -29,6 +29,7 @@ from operator import itemgetter
 import numpy as np
 
 from cql_agents.bap import biased_play
+from cql_agents.replay import ReplayBuffer
 from cql_agents.schedules import Epsilon, PowerDecay, StepSize
 from cql_agents.streams import UniformStream
 
@@ -52,6 +53,8 @@ class TabularLearner:
         step_size: StepSize,
         explore: PowerDecay,
         temperature: PowerDecay,
+        replay: int = 0,
+        buffer_size: int = 1,
     ) -> None:
         self.robot = robot
         self.action_counts = action_counts
@@ -69,6 +72,8 @@ class TabularLearner:
         self.stream = UniformStream(rng)
         self.gamma, self.q_init = gamma, q_init
         self.step_size, self.explore, self.temperature = step_size, explore, temperature
+        self.replay = replay
+        self.buffer = ReplayBuffer(buffer_size) if replay else None
         self.q: list[list[float]] = []
         self.n_sa: list[list[int]] = []
         self.n_s: list[int] = []
@@ -132,13 +137,40 @@ class TabularLearner:
     # ------------------------------------------------------------------ learning
     def observe(self, s: int, joint: int, reward: float, s2: int, terminated: bool) -> None:
         c = self.column(joint)
-        counts = self.n_sa[s]
-        counts[c] += 1
+        self.n_sa[s][c] += 1
         self.n_s[s] += 1
+        self._learn(s, c, reward, s2, terminated)
+        if self.replay:
+            self._replay(s, joint, reward, s2, terminated)
+
+    def _learn(self, s: int, c: int, reward: float, s2: int, terminated: bool) -> None:
+        """Eq. 5 on column `c` of state `s`, at the step size of its current count."""
         row = self.q[s]
         target = reward if terminated else reward + self.gamma * max(self.q[s2])
         delta = target - row[c]
-        row[c] += self._rate(counts[c], delta) * delta
+        row[c] += self._rate(self.n_sa[s][c], delta) * delta
+
+    def _replay(self, s: int, joint: int, reward: float, s2: int, terminated: bool) -> None:
+        """Keep the transition, then learn again from `replay` kept ones (counts unchanged)."""
+        buffer = self.buffer
+        buffer.add(s, joint, reward, s2, terminated)
+        states, joints, rewards, states2, ends = (
+            buffer.s,
+            buffer.joint,
+            buffer.reward,
+            buffer.s2,
+            buffer.terminated,
+        )
+        q, n_sa, gamma, rate = self.q, self.n_sa, self.gamma, self._rate
+        own = None if self.joint_table else self.own
+        for i in buffer.slots(self.replay):
+            # `_learn` inlined (a hot path: `replay` updates per step)
+            x = states[i]
+            c = joints[i] if own is None else own[joints[i]]
+            row = q[x]
+            target = rewards[i] if ends[i] else rewards[i] + gamma * max(q[states2[i]])
+            delta = target - row[c]
+            row[c] += rate(n_sa[x][c], delta) * delta
 
     def _rate(self, n: int, delta: float) -> float:
         return self.step_size(n)
@@ -149,19 +181,24 @@ class TabularLearner:
             "q": np.asarray(self.q, dtype=float).reshape(-1, self.width),
             "n_sa": np.asarray(self.n_sa, dtype=np.int64).reshape(-1, self.width),
             "n_s": np.asarray(self.n_s, dtype=np.int64),
+            **(self.buffer.tables() if self.buffer is not None else {}),
         }
 
     def load_tables(self, tables: dict[str, np.ndarray]) -> None:
         self.q = tables["q"].tolist()
         self.n_sa = tables["n_sa"].tolist()
         self.n_s = tables["n_s"].tolist()
+        if self.buffer is not None:
+            self.buffer.load_tables(tables)
 
 
 class CoordinatedQLearner(TabularLearner):
     """Q-learning on joint actions + biased adaptive play (the paper's CQL)."""
 
-    def __init__(self, *args, k: int, m: int, epsilon: Epsilon, **kwargs) -> None:
-        self.k, self.m, self.epsilon = k, m, epsilon
+    def __init__(
+        self, *args, k: int, m: int, epsilon: Epsilon, tie_break: str = "value", **kwargs
+    ) -> None:
+        self.k, self.m, self.epsilon, self.tie_break = k, m, epsilon, tie_break
         self.history: list[deque] = []
         self._global_min, self._at_global_min = 0, 0
         super().__init__(*args, **kwargs)
@@ -199,6 +236,7 @@ class CoordinatedQLearner(TabularLearner):
             self.stride,
             allowed,
             self.stream,
+            self.tie_break,
         )
 
     def _exploit(self, s: int, allowed, explore: bool) -> int:
@@ -227,6 +265,8 @@ class CoordinatedQLearner(TabularLearner):
         delta = target - row[joint]
         row[joint] += self._rate(counts[joint], delta) * delta
         self.history[s].append(joint)
+        if self.replay:
+            self._replay(s, joint, reward, s2, terminated)
 
     def tables(self) -> dict[str, np.ndarray]:
         out = super().tables()

@@ -1,10 +1,10 @@
 """Schedules: step sizes, GLIE exploration and the epsilon of the virtual games.
 
 Every schedule is a small frozen object of visit counts, so a user can swap one in and the compiled
-backend can read its numbers. Defaults (documented in `docs/algorithm.md`):
+backend can read its numbers. The forms (the teams' defaults are in `docs/algorithm.md`):
 
-- step size ``alpha(n) = 1 / n ** omega`` with ``omega = 0.8`` (``n`` = visits of (s, a), after
-  counting this one), or a constant;
+- step size ``alpha(n) = 1 / n ** omega`` (``n`` = visits of (s, a), after counting this one),
+  or a constant;
 - exploration probability ``p(n) = explore_start * (1 + n / explore_scale) ** -explore_power``
   and Boltzmann temperature ``tau(n) = temperature_start * (1 + n / temperature_scale) **
   -temperature_power`` with ``n`` = visits of the state: GLIE for ``explore_power <= 1``;

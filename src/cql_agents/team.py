@@ -29,10 +29,12 @@ from cql_agents.learners import (
     TabularLearner,
 )
 from cql_agents.metrics import IntervalStats, Logger, optimal_action_mask
+from cql_agents.replay import check_count
 from cql_agents.schedules import Epsilon, PowerDecay, StepSize
 from cql_agents.streams import UniformStream
 
 BACKENDS = ("python", "numba")
+TIE_BREAKS = ("value", "uniform")
 _ABSENT = object()  # marks an agent without an observation
 
 
@@ -43,12 +45,16 @@ class TabularTeam:
         env: a PettingZoo ParallelEnv (or a parallelizable AEC env) with Discrete actions.
         seed: seeds every random stream (env resets, each robot's learning and predict streams).
         gamma: discount; default the env model's ``gamma`` or 0.95.
-        q_init: initial Q-value of every pair (optimism drives exploration).
+        q_init: initial Q-value of every pair; only never-tried pairs keep it (``alpha(1) = 1``),
+            so above the true values it makes them attractive (see docs/algorithm.md).
         omega: step size ``1 / n(s, a) ** omega``; `alpha` (a constant) replaces it when given.
         explore_start, explore_scale, explore_power: ``p_explore(n) = start (1 + n/scale)^-power``
             with ``n`` the visits of the state (GLIE when ``power <= 1``).
         temperature_start, temperature_scale, temperature_power: the Boltzmann temperature,
             same form.
+        replay: after each real update, eq. 5 again on this many transitions of the robot's
+            replay buffer (`cql_agents.replay`, a fixed quasi-random order; 0: online only).
+        buffer_size: transitions each robot's replay buffer keeps (the most recent).
         state_fn: ``state_fn(env) -> value`` replaces the state key (see `cql_agents.adapters`).
         backend: "python", or "numba" for envs with an exact model (needs the ``[fast]`` extra).
     """
@@ -62,15 +68,17 @@ class TabularTeam:
         *,
         seed: int | None = None,
         gamma: float | None = None,
-        q_init: float = 20.0,
-        omega: float = 0.8,
+        q_init: float = 6.0,
+        omega: float = 0.51,
         alpha: float | None = None,
-        explore_start: float = 1.0,
-        explore_scale: float = 10.0,
-        explore_power: float = 1.0,
+        explore_start: float = 0.5,
+        explore_scale: float = 100.0,
+        explore_power: float = 0.5,
         temperature_start: float = 5.0,
         temperature_scale: float = 10.0,
-        temperature_power: float = 0.5,
+        temperature_power: float = 0.0,
+        replay: int = 4,
+        buffer_size: int = 1_000_000,
         state_fn: Callable | None = None,
         backend: str = "python",
     ) -> None:
@@ -98,6 +106,8 @@ class TabularTeam:
             "temperature_start": temperature_start,
             "temperature_scale": temperature_scale,
             "temperature_power": temperature_power,
+            "replay": check_count("replay", replay, 0),
+            "buffer_size": check_count("buffer_size", buffer_size, 1),
             **self._extra_hyperparameters(),
         }
         self.step_size = StepSize(omega, alpha)
@@ -146,6 +156,8 @@ class TabularTeam:
             self.step_size,
             self.explore,
             self.temperature,
+            replay=self.hyperparameters["replay"],
+            buffer_size=self.hyperparameters["buffer_size"],
             **self._learner_kwargs(),
         )
 
@@ -472,7 +484,9 @@ class CQL(TabularTeam):
     """Coordinated Q-learning: Q-learning on joint actions + biased adaptive play.
 
     Extra args: `k` (K-sample size, 3), `m` (history length, default ``K (N + 2)``; smaller values
-    are rejected), `epsilon_c` (0.5), `epsilon_p` (0.4), `epsilon_scope` ("state" or "global").
+    are rejected), `epsilon_c` (0.05), `epsilon_p` (0.4), `epsilon_scope` ("state" or "global"),
+    `tie_break` ("value": the best response's ties go to the own part of the best joint action
+    first; "uniform": uniformly, the paper's literal rule).
     """
 
     learner_class = CoordinatedQLearner
@@ -483,11 +497,14 @@ class CQL(TabularTeam):
         *,
         k: int = 3,
         m: int | None = None,
-        epsilon_c: float = 0.5,
+        epsilon_c: float = 0.05,
         epsilon_p: float = 0.4,
         epsilon_scope: str = "state",
+        tie_break: str = "value",
         **kwargs,
     ) -> None:
+        if tie_break not in TIE_BREAKS:
+            raise ValueError(f"tie_break must be one of {TIE_BREAKS}, got {tie_break!r}")
         n = len(as_parallel(env).possible_agents)
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"k (the K-sample size) must be an integer >= 1, got {k!r}")
@@ -497,13 +514,15 @@ class CQL(TabularTeam):
                 f"m (history length) must be an integer >= k(N+2) = {k * (n + 2)} "
                 f"for k={k}, N={n} (Theorem 1), got {m!r}"
             )
-        self._cql = {"k": k, "m": m, "epsilon": Epsilon(epsilon_c, epsilon_p, epsilon_scope)}
+        epsilon = Epsilon(epsilon_c, epsilon_p, epsilon_scope)
+        self._cql = {"k": k, "m": m, "epsilon": epsilon, "tie_break": tie_break}
         self._cql_hyper = {
             "k": k,
             "m": m,
             "epsilon_c": epsilon_c,
             "epsilon_p": epsilon_p,
             "epsilon_scope": epsilon_scope,
+            "tie_break": tie_break,
         }
         super().__init__(env, **kwargs)
 
@@ -534,9 +553,17 @@ class IndependentQ(TabularTeam):
 
 
 class DistributedQ(TabularTeam):
-    """Distributed Q-learning (Lauer & Riedmiller 2000): optimistic updates, sticky policies."""
+    """Distributed Q-learning (Lauer & Riedmiller 2000): optimistic updates, sticky policies.
+
+    It takes no `replay`: its update is a max, not eq. 5 with a step size.
+    """
 
     learner_class = DistributedQLearner
+
+    def __init__(self, env: Any, *, replay: int = 0, **kwargs) -> None:
+        if check_count("replay", replay, 0) != 0:
+            raise ValueError(f"replay must be 0 for DistributedQ (a max update), got {replay!r}")
+        super().__init__(env, replay=0, **kwargs)
 
 
 class HystereticQ(TabularTeam):

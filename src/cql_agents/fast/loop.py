@@ -26,7 +26,10 @@ for draw and float operation for float operation, `TeamNavEnv.step`/`reset`, the
   values as ``rng.random(BLOCK)``) exactly when the Python `UniformStream` would be;
 - schedules at visit counts below ``sched.shape[1]`` are looked up in tables the schedule objects
   computed (see `state.schedule_tables`), larger counts use the same ``pow`` expression;
-- `_decide`, `_biased_play` and `_observe` are inlined by numba itself (``inline="always"``, at
+- experience replay (`_replay`): each robot's ring of its last transitions, ``buffers[f][r, slot]``
+  (one array per field) and ``counters[r] = [added, draws]``, replayed in the Weyl order of
+  `cql_agents.replay` (no random draws), so the replayed updates repeat the Python ones exactly;
+- `_decide`, `_biased_play` and `_learn` are inlined by numba itself (``inline="always"``, at
   the Numba IR level, before LLVM): measured on the maze, CQL +30% CPU steps/s, IndependentQ
   +50%, CentralQ +60%, compiling ~1 s longer;
 - every function is compiled with ``_nrt=False``: no reference counting in the loop (it was a
@@ -53,8 +56,8 @@ NUM_FPARAMS = 12
 # iparams
 I_ALGO, I_K, I_M, I_EPS_GLOBAL, I_CONST_ALPHA, I_NEUMAIER, I_HAS_OPTIMAL = 0, 1, 2, 3, 4, 5, 6
 I_MAX_CYCLES, I_STOP_AT_LOG, I_LOG_INTERVAL, I_JOINT = 7, 8, 9, 10
-I_BLOCK, I_ENV_BLOCK, I_SPECULATE = 11, 12, 13
-NUM_IPARAMS = 14
+I_BLOCK, I_ENV_BLOCK, I_SPECULATE, I_REPLAY, I_TIE_VALUE = 11, 12, 13, 14, 15
+NUM_IPARAMS = 16
 # iparams[I_SPECULATE]: which next states' records to request before the joint action is known
 SPECULATE_NONE, SPECULATE_LAST, SPECULATE_ALL = 0, 1, 2
 # env integer state
@@ -67,6 +70,7 @@ G_RETURNS, G_EPISODE_RETURN, G_CUMULATIVE = 0, 1, 2
 NUM_FACC = 3
 # bits of an outcome's flags (see state.env_tables)
 F_COLLISION, F_TERMINAL = 1, 2
+WEYL, WEYL_MASK = 2654435769, (1 << 32) - 1  # cql_agents.replay's slot sequence
 PREFETCH_LINES = 8  # at most this many cache lines of one table a step
 # rows of the schedule tables: value at visit count n, computed by Python (see state.py)
 S_EXPLORE, S_TEMPERATURE, S_STEP, S_EPSILON = 0, 1, 2, 3
@@ -230,7 +234,7 @@ def _boltzmann(vals, n, tau, neumaier, r, sbuf, spos, weights):
 
 @njit(cache=True, _nrt=False, inline="always")
 def _biased_play(
-    q, r, s, eps, hist, k, m, own, rest, stride, n_own, width,
+    q, r, s, eps, hist, k, m, own, rest, stride, n_own, width, by_value,
     sbuf, spos, positions, sample, best,
 ):  # fmt: skip
     """`cql_agents.bap.biased_play` on robot r's row and history of state s."""
@@ -278,6 +282,19 @@ def _biased_play(
         if score == top_score:
             best[count] = b
             count += 1
+    if by_value and count > 1:  # ties: the own actions of the row's best joint action
+        top_value, kept = -math.inf, 0
+        for i in range(count):
+            value = -math.inf
+            for a in range(width):
+                if own[r, a] == best[i] and q[s, r, a] > value:
+                    value = q[s, r, a]
+            if value > top_value:
+                top_value, kept = value, 0
+            if value == top_value:
+                best[kept] = best[i]
+                kept += 1
+        count = kept
     if count == 1:
         return best[0]
     u = _take(r, sbuf, spos)
@@ -285,13 +302,11 @@ def _biased_play(
 
 
 @njit(cache=True, _nrt=False, inline="always")
-def _observe(
-    q, n_sa, n_s, r, s, c, reward, s2, terminated, width, gamma, const_alpha, alpha, omega,
+def _learn(
+    q, n_sa, r, s, c, reward, s2, terminated, width, gamma, const_alpha, alpha, omega,
     hysteretic, beta, sched,
 ):  # fmt: skip
-    """`TabularLearner.observe` (and the hysteretic rate) on column c."""
-    n_sa[s, r, c] += 1
-    n_s[s, r] += 1
+    """`TabularLearner._learn`: eq. 5 on column c at the step size of its current count."""
     if terminated:
         target = reward
     else:
@@ -310,6 +325,33 @@ def _observe(
     else:
         rate = n_sa[s, r, c] ** -omega
     q[s, r, c] += rate * delta
+
+
+@njit(cache=True, _nrt=False)
+def _replay(
+    q, n_sa, r, s, joint, reward, s2, terminated, replay, buffers, counters, own, width,
+    joint_table, gamma, const_alpha, alpha, omega, hysteretic, beta, sched,
+):  # fmt: skip
+    """`TabularLearner._replay` (`cql_agents.replay`): keep the transition in robot r's ring,
+    then eq. 5 on the next `replay` slots of the Weyl sequence."""
+    b_s, b_joint, b_reward, b_s2, b_term = buffers
+    capacity = b_s.shape[1]
+    added, draws = counters[r, 0], counters[r, 1]
+    slot = added % capacity
+    b_s[r, slot], b_joint[r, slot], b_reward[r, slot] = s, joint, reward
+    b_s2[r, slot], b_term[r, slot] = s2, terminated
+    counters[r, 0] = added + 1
+    size = np.uint64(min(added + 1, capacity))
+    for d in range(draws, draws + replay):
+        h = (np.uint64(d & WEYL_MASK) * np.uint64(WEYL)) & np.uint64(WEYL_MASK)
+        i = np.int64((h * size) >> np.uint64(32))
+        x, a = np.int64(b_s[r, i]), np.int64(b_joint[r, i])
+        c = a if joint_table else own[r, a]
+        _learn(
+            q, n_sa, r, x, c, b_reward[r, i], np.int64(b_s2[r, i]), b_term[r, i], width,
+            gamma, const_alpha, alpha, omega, hysteretic, beta, sched,
+        )  # fmt: skip
+    counters[r, 1] = draws + replay
 
 
 @njit(cache=True, _nrt=False)
@@ -374,7 +416,7 @@ def _decide(
                     eps = eps_c * max(visits_min, 1) ** -eps_p
                 action = _biased_play(
                     q, r, s, eps, hist, k, m, own, rest, stride[r], num_own[r],
-                    width[r], sbuf, spos, positions, sample, best,
+                    width[r], iparams[I_TIE_VALUE] != 0, sbuf, spos, positions, sample, best,
                 )  # fmt: skip
                 return action, False
         elif algo == JOINT_ACTION_Q:
@@ -413,7 +455,7 @@ def run(
     head, outcomes, rewards, initial_cdf, optimal,
     env_rng, env_buf, ienv,
     rngs, sbuf, spos, explored,
-    q, n_sa, n_s, hist, policy, gmin,
+    q, n_sa, n_s, hist, policy, gmin, buffers, counters,
     own, rest, stride, num_own, width, team_strides,
     acc, facc, irows, frows, vals, weights, best, positions, sample, actions,
 ):  # fmt: skip
@@ -431,6 +473,8 @@ def run(
     log_interval, num_joint = iparams[I_LOG_INTERVAL], iparams[I_JOINT]
     block, env_block = iparams[I_BLOCK], iparams[I_ENV_BLOCK]
     speculate = iparams[I_SPECULATE]
+    replay = iparams[I_REPLAY]
+    joint_table = algo == CQL or algo == JOINT_ACTION_Q or algo == CENTRAL_Q  # noqa: SIM109
     head_cdf, head_next, head_reward, head_flags = head
     gamma = fparams[F_GAMMA]
     omega, alpha, beta = fparams[F_OMEGA], fparams[F_ALPHA], fparams[F_BETA]
@@ -507,10 +551,7 @@ def run(
             acc[A_OPTIMAL] += 1
         # ---------------------------------------------------------------- updates
         for r in range(num_robots):
-            if algo == CQL or algo == JOINT_ACTION_Q or algo == CENTRAL_Q:  # noqa: SIM109
-                c = joint
-            else:
-                c = own[r, joint]
+            c = joint if joint_table else own[r, joint]
             if algo == CQL and eps_global and n_sa[s, r, c] == gmin[r, 0]:
                 gmin[r, 1] -= 1
                 if gmin[r, 1] == 0:
@@ -557,8 +598,10 @@ def run(
                         saved = _refill(r, rngs[r], sbuf, spos, saved, block)
                     policy[s, r] = choice
             else:
-                _observe(
-                    q, n_sa, n_s, r, s, c, reward, s2, terminated, width[r], gamma,
+                n_sa[s, r, c] += 1
+                n_s[s, r] += 1
+                _learn(
+                    q, n_sa, r, s, c, reward, s2, terminated, width[r], gamma,
                     const_alpha, alpha, omega, hysteretic, beta, sched,
                 )  # fmt: skip
             if algo == CQL:
@@ -570,6 +613,12 @@ def run(
                 else:
                     hist[s, r, 2 + start] = joint
                     hist[s, r, 0] = start + 1 if start + 1 < m else 0
+            if replay > 0:
+                _replay(
+                    q, n_sa, r, s, joint, reward, s2, terminated, replay, buffers, counters,
+                    own, width[r], joint_table, gamma, const_alpha, alpha, omega, hysteretic,
+                    beta, sched,
+                )  # fmt: skip
         # ---------------------------------------------------------------- bookkeeping
         facc[G_EPISODE_RETURN] += reward
         facc[G_CUMULATIVE] += reward

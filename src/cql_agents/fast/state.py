@@ -31,6 +31,7 @@ import numpy as np
 from cql_agents import learners as L
 from cql_agents.fast import loop
 from cql_agents.metrics import IntervalStats, optimal_action_mask
+from cql_agents.replay import COLUMNS, DTYPES
 from cql_agents.schedules import Epsilon, PowerDecay, StepSize
 from cql_agents.streams import BLOCK
 
@@ -268,6 +269,7 @@ def pack(team, algo: int, total_timesteps: int = 0) -> dict[str, Any]:
             gmin[r] = t["global_min"]
         if "policy" in t:
             policy[:, r] = t["policy"]
+    buffers, counters = _replay_arrays(learners, tables, total_timesteps)
     rests = [learner.stream.get_state()["rest"] for learner in learners]
     # room for a refill after the draws of an unfinished decision (at most k + 2 of them)
     k = learners[0].k if algo == loop.CQL else 1
@@ -287,6 +289,8 @@ def pack(team, algo: int, total_timesteps: int = 0) -> dict[str, Any]:
         "hist": hist,
         "policy": policy,
         "gmin": gmin,
+        "buffers": buffers,
+        "counters": counters,
         "own": np.array([list(learner.own) for learner in learners], dtype=np.int64),
         "rest": np.array([list(learner.rest) for learner in learners], dtype=np.int64),
         "stride": np.array([learner.stride for learner in learners], dtype=np.int64),
@@ -296,6 +300,23 @@ def pack(team, algo: int, total_timesteps: int = 0) -> dict[str, Any]:
         "num_joint": num_joint,
         "m": m,
     }
+
+
+def _replay_arrays(learners, tables, total_timesteps: int) -> tuple[tuple, np.ndarray]:
+    """The replay rings as ``(robot, slot)`` arrays, one per field, sized for the slots this
+    call can reach, and the ``[added, draws]`` counters (stubs without replay)."""
+    num_robots = len(learners)
+    counters = np.zeros((num_robots, 2), dtype=np.int64)
+    if not learners[0].replay:
+        return tuple(np.zeros((num_robots, 1), dtype) for dtype in DTYPES), counters
+    held = [len(t["replay_s"]) for t in tables]
+    room = min(learners[0].buffer.capacity, max(held) + total_timesteps)
+    buffers = tuple(np.zeros((num_robots, room), dtype) for dtype in DTYPES)
+    for r, t in enumerate(tables):
+        for buffer, name in zip(buffers, COLUMNS, strict=True):
+            buffer[r, : held[r]] = t[f"replay_{name}"]
+        counters[r] = t["replay_counters"]
+    return buffers, counters
 
 
 def unpack(team, algo: int, arrays: dict[str, Any]) -> None:
@@ -319,6 +340,12 @@ def unpack(team, algo: int, arrays: dict[str, Any]) -> None:
             tables["global_min"] = arrays["gmin"][r]
         if algo == loop.DISTRIBUTED_Q:
             tables["policy"] = arrays["policy"][:, r]
+        if learner.replay:
+            counters = arrays["counters"][r]
+            held = min(int(counters[0]), arrays["buffers"][0].shape[1])
+            for buffer, name in zip(arrays["buffers"], COLUMNS, strict=True):
+                tables[f"replay_{name}"] = buffer[r, :held]
+            tables["replay_counters"] = counters
         with _gc_paused():  # the new tables are many small lists: no collection per thousand
             learner.load_tables(tables)
         learner.explored = bool(arrays["explored"][r])
@@ -375,6 +402,7 @@ def _params(team, algo: int, optimal_known: bool, log_interval: int, env, arrays
         fparams[loop.F_EPS_C], fparams[loop.F_EPS_P] = epsilon.c, epsilon.p
         iparams[loop.I_EPS_GLOBAL] = epsilon.scope == "global"
         iparams[loop.I_K], iparams[loop.I_M] = learner.k, learner.m
+        iparams[loop.I_TIE_VALUE] = learner.tie_break == "value"
     iparams[loop.I_ALGO] = algo
     iparams[loop.I_NEUMAIER] = sys.version_info >= (3, 12)
     iparams[loop.I_HAS_OPTIMAL] = optimal_known
@@ -383,6 +411,7 @@ def _params(team, algo: int, optimal_known: bool, log_interval: int, env, arrays
     iparams[loop.I_JOINT] = arrays["num_joint"]
     iparams[loop.I_BLOCK], iparams[loop.I_ENV_BLOCK] = BLOCK, ENV_BLOCK
     iparams[loop.I_SPECULATE] = SPECULATE.get(algo, loop.SPECULATE_NONE)
+    iparams[loop.I_REPLAY] = learner.replay
     return fparams, iparams
 
 
@@ -462,7 +491,7 @@ def learn_compiled(
                 *tables, optimal, env.np_random, env_buf, ienv,
                 a["rngs"], a["sbuf"], a["spos"], a["explored"],
                 a["q"], a["n_sa"], a["n_s"], a["hist"], a["policy"],
-                a["gmin"], a["own"], a["rest"], a["stride"], a["num_own"], a["width"],
+                a["gmin"], a["buffers"], a["counters"], a["own"], a["rest"], a["stride"], a["num_own"], a["width"],
                 a["team_strides"], acc, facc, irows, frows, *scratch,
             )  # fmt: skip
             t1 = time.perf_counter()
