@@ -10,6 +10,10 @@ learners' Python tables converted to arrays and back). Targets (issue 6): >= 1,0
 
     python benchmarks/compiled_learners.py
     python benchmarks/compiled_learners.py --algorithms CQL --numba-steps 5000000 --repeats 5
+    python benchmarks/compiled_learners.py --set replay=0   # online updates only
+
+With the default ``replay=4`` every env step makes 5 updates per robot, 4 of them on random-looking
+states whose records are not in cache, so steps/s drop several-fold against ``replay=0``.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import tempfile
 import time
 
 from cql_agents import CQL, CentralQ, IndependentQ
+from cql_agents.cli import parse_assignment
 from cql_agents.metrics import optimal_action_mask
 from topo_nav_env import maze_v0
 
@@ -74,7 +79,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-compile", action="store_true", help="no fresh-process probes")
     parser.add_argument("--json", help="also write the rows to this file")
+    parser.add_argument("--set", action="append", default=[], type=parse_assignment)
     args = parser.parse_args()
+    settings = dict(args.set)
 
     env = maze_v0.parallel_env()
     optimal = optimal_action_mask(env.model)
@@ -88,7 +95,7 @@ def main() -> None:
                 row["cached_load_s"] = compile_seconds(name, cache)
         teams = {}
         for backend in ("python", "numba"):
-            team = cls(maze_v0.parallel_env(), seed=0, backend=backend)
+            team = cls(maze_v0.parallel_env(), seed=0, backend=backend, **settings)
             team._optimal = optimal  # value iteration once, outside the timings
             team.learn(1_000)  # warm-up (and, for numba, the kernel load)
             teams[backend] = team
@@ -106,7 +113,7 @@ def main() -> None:
 
     print(
         f"maze, {args.numba_steps:,} numba / {args.python_steps:,} python steps per call, "
-        f"median of {args.repeats}\n"
+        f"median of {args.repeats}, settings {settings or 'defaults'}\n"
     )
     print(
         "| algorithm | numba steps/s (wall / cpu) | python steps/s (wall / cpu) "

@@ -29,6 +29,8 @@ for draw and float operation for float operation, `TeamNavEnv.step`/`reset`, the
 - experience replay (`_replay`): each robot's ring of its last transitions, ``buffers[f][r, slot]``
   (one array per field) and ``counters[r] = [added, draws]``, replayed in the Weyl order of
   `cql_agents.replay` (no random draws), so the replayed updates repeat the Python ones exactly;
+  the order being known ahead, it requests the next step's replayed records and the ring entries
+  of the step after (CQL on the maze, CPU steps/s: 585-617k against 450k without, busy machine);
 - `_decide`, `_biased_play` and `_learn` are inlined by numba itself (``inline="always"``, at
   the Numba IR level, before LLVM): measured on the maze, CQL +30% CPU steps/s, IndependentQ
   +50%, CentralQ +60%, compiling ~1 s longer;
@@ -352,6 +354,24 @@ def _replay(
             gamma, const_alpha, alpha, omega, hysteretic, beta, sched,
         )  # fmt: skip
     counters[r, 1] = draws + replay
+    # hints for the next two steps (their sizes may be one larger): the records of the next
+    # step's replayed states, and the ring entries of the step after
+    width_bytes = q.strides[0]
+    for ahead in range(1, 3):
+        later = np.uint64(min(added + 1 + ahead, capacity))
+        for d in range(draws + ahead * replay, draws + (ahead + 1) * replay):
+            h = (np.uint64(d & WEYL_MASK) * np.uint64(WEYL)) & np.uint64(WEYL_MASK)
+            i = np.int64((h * later) >> np.uint64(32))
+            if ahead == 1:
+                _prefetch_range(q, np.int64(b_s[r, i]) * width_bytes, width_bytes)
+                _prefetch_range(q, np.int64(b_s2[r, i]) * width_bytes, width_bytes)
+            else:
+                at = r * capacity + i
+                _prefetch(b_s, at * b_s.itemsize)
+                _prefetch(b_s2, at * b_s2.itemsize)
+                _prefetch(b_joint, at * b_joint.itemsize)
+                _prefetch(b_reward, at * b_reward.itemsize)
+                _prefetch(b_term, at * b_term.itemsize)
 
 
 @njit(cache=True, _nrt=False)
