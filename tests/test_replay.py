@@ -3,6 +3,8 @@ update does, and that it keeps the robots' tables equal and survives save/load."
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -117,3 +119,21 @@ def test_replay_brings_q_closer_to_q_star_for_the_same_steps():
             q, n = np.asarray(team.learners[0].q), np.asarray(team.learners[0].n_sa)
             errors.append(np.abs(q - q_star)[n > 0].mean())
         assert errors[1] < errors[0], (seed, errors)
+
+
+def test_files_saved_before_replay_load_with_their_behaviour(tmp_path):
+    """A file without the `replay`, `buffer_size` and `tie_break` entries (saved before they
+    existed) loads as online learning with uniform ties, as it was made."""
+    old = CQL(grid_v0.parallel_env(size=2), seed=1, replay=0, tie_break="uniform").learn(2_000)
+    old.save(tmp_path / "new.npz")
+    with np.load(tmp_path / "new.npz") as data:
+        arrays = {name: data[name] for name in data.files}
+    meta = json.loads(str(arrays["meta"]))
+    for name in ("replay", "buffer_size", "tie_break"):
+        del meta["hyperparameters"][name]
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez_compressed(tmp_path / "old.npz", **arrays)
+    loaded = CQL.load(tmp_path / "old.npz", env=grid_v0.parallel_env(size=2))
+    assert loaded.hyperparameters["replay"] == 0 and loaded.learners[0].buffer is None
+    assert loaded.learners[0].tie_break == "uniform"
+    assert loaded.learners[0].q == old.learners[0].q

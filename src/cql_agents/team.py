@@ -61,6 +61,7 @@ class TabularTeam:
 
     learner_class: type[TabularLearner] = TabularLearner
     central = False
+    saved_before: dict[str, Any] = {"replay": 0}  # `load`: values of options added later
 
     def __init__(
         self,
@@ -435,7 +436,8 @@ class TabularTeam:
             raise ValueError(f"{path} is not a saved topo-nav model: {error}") from None
         if meta.get("class") != cls.__name__:
             raise ValueError(f"{path} holds a {meta.get('class')} model, not a {cls.__name__}")
-        hyper = {**meta["hyperparameters"], **overrides}
+        # files saved before a hyperparameter existed were made with its old behaviour
+        hyper = {**cls.saved_before, **meta["hyperparameters"], **overrides}
         team = cls(env, **hyper)
         saved, current = meta["signature"], team.adapter.signature()
         for field_name in current:
@@ -490,6 +492,7 @@ class CQL(TabularTeam):
     """
 
     learner_class = CoordinatedQLearner
+    saved_before = {"replay": 0, "tie_break": "uniform"}
 
     def __init__(
         self,
