@@ -329,6 +329,14 @@ def _learn(
     q[s, r, c] += rate * delta
 
 
+@njit(cache=True, _nrt=False, inline="always")
+def _weyl_slot(d, size):
+    """`ReplayBuffer.slots`: the slot of replay number `d` in a ring holding `size` (uint64)
+    entries."""
+    h = (np.uint64(d & WEYL_MASK) * np.uint64(WEYL)) & np.uint64(WEYL_MASK)
+    return np.int64((h * size) >> np.uint64(32))
+
+
 @njit(cache=True, _nrt=False)
 def _replay(
     q, n_sa, r, s, joint, reward, s2, terminated, replay, buffers, counters, own, width,
@@ -345,8 +353,7 @@ def _replay(
     counters[r, 0] = added + 1
     size = np.uint64(min(added + 1, capacity))
     for d in range(draws, draws + replay):
-        h = (np.uint64(d & WEYL_MASK) * np.uint64(WEYL)) & np.uint64(WEYL_MASK)
-        i = np.int64((h * size) >> np.uint64(32))
+        i = _weyl_slot(d, size)
         x, a = np.int64(b_s[r, i]), np.int64(b_joint[r, i])
         c = a if joint_table else own[r, a]
         _learn(
@@ -354,24 +361,22 @@ def _replay(
             gamma, const_alpha, alpha, omega, hysteretic, beta, sched,
         )  # fmt: skip
     counters[r, 1] = draws + replay
-    # hints for the next two steps (their sizes may be one larger): the records of the next
-    # step's replayed states, and the ring entries of the step after
+    # hints for the next two steps (the ring may hold one and two more by then): the records
+    # of the next step's replayed states, and the ring entries of the step after
     width_bytes = q.strides[0]
-    for ahead in range(1, 3):
-        later = np.uint64(min(added + 1 + ahead, capacity))
-        for d in range(draws + ahead * replay, draws + (ahead + 1) * replay):
-            h = (np.uint64(d & WEYL_MASK) * np.uint64(WEYL)) & np.uint64(WEYL_MASK)
-            i = np.int64((h * later) >> np.uint64(32))
-            if ahead == 1:
-                _prefetch_range(q, np.int64(b_s[r, i]) * width_bytes, width_bytes)
-                _prefetch_range(q, np.int64(b_s2[r, i]) * width_bytes, width_bytes)
-            else:
-                at = r * capacity + i
-                _prefetch(b_s, at * b_s.itemsize)
-                _prefetch(b_s2, at * b_s2.itemsize)
-                _prefetch(b_joint, at * b_joint.itemsize)
-                _prefetch(b_reward, at * b_reward.itemsize)
-                _prefetch(b_term, at * b_term.itemsize)
+    size = np.uint64(min(added + 2, capacity))
+    for d in range(draws + replay, draws + 2 * replay):
+        i = _weyl_slot(d, size)
+        _prefetch_range(q, np.int64(b_s[r, i]) * width_bytes, width_bytes)
+        _prefetch_range(q, np.int64(b_s2[r, i]) * width_bytes, width_bytes)
+    size = np.uint64(min(added + 3, capacity))
+    for d in range(draws + 2 * replay, draws + 3 * replay):
+        at = r * capacity + _weyl_slot(d, size)
+        _prefetch(b_s, at * b_s.itemsize)
+        _prefetch(b_s2, at * b_s2.itemsize)
+        _prefetch(b_joint, at * b_joint.itemsize)
+        _prefetch(b_reward, at * b_reward.itemsize)
+        _prefetch(b_term, at * b_term.itemsize)
 
 
 @njit(cache=True, _nrt=False)
