@@ -161,16 +161,9 @@ class TabularLearner:
             buffer.s2,
             buffer.terminated,
         )
-        q, n_sa, gamma, rate = self.q, self.n_sa, self.gamma, self._rate
-        own = None if self.joint_table else self.own
+        learn, column = self._learn, self.column
         for i in buffer.slots(self.replay):
-            # `_learn` inlined (a hot path: `replay` updates per step)
-            x = states[i]
-            c = joints[i] if own is None else own[joints[i]]
-            row = q[x]
-            target = rewards[i] if ends[i] else rewards[i] + gamma * max(q[states2[i]])
-            delta = target - row[c]
-            row[c] += rate(n_sa[x][c], delta) * delta
+            learn(states[i], column(joints[i]), rewards[i], states2[i], ends[i])
 
     def _rate(self, n: int, delta: float) -> float:
         return self.step_size(n)
