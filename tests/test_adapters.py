@@ -199,60 +199,119 @@ def test_non_discrete_action_space_names_the_agent(space):
 def test_dense_observation_keys():
     for kind in ("discrete", "box-int"):
         adapter = EnvAdapter(ChainEnv(obs=kind))
-        assert adapter.keyed_by == "observations" and adapter.num_states == 16
+        assert adapter.keyed_by == "observation" and adapter.per_agent
+        assert [adapter.num_states(k) for k in range(2)] == [4, 4]
         observations, _ = adapter.env.reset()
-        assert adapter.key_of_observations(observations) == 0
+        assert adapter.keys(observations) == [0, 0]
         adapter.env.position = 2
         observations = {a: adapter.env._obs(a) for a in "ab"}
-        assert adapter.key_of_observations(observations) == 2 * 4 + 2
+        assert adapter.keys(observations) == [2, 2]
+        assert adapter.keys({"a": observations["a"]}) == [2, None]
+
+
+def test_joint_observation_keys_share_one_range_when_the_agents_see_the_same():
+    adapter = EnvAdapter(ChainEnv(), state_key="joint_observation")
+    assert not adapter.per_agent and adapter.num_states() == 4
+    adapter.env.reset()
+    assert adapter.keys({"a": 3, "b": 3}) == [3, 3]
+    different = adapter.keys({"a": 1, "b": 2})[0]
+    assert different >= 4 and adapter.keys({"a": 2, "b": 1})[0] not in (different, 0, 1, 2, 3)
+    assert adapter.keys({"a": 1, "b": 2})[0] == different  # numbered once
+
+
+def test_each_robot_keys_on_its_own_observation():
+    """Agents that see different things get different keys: nothing of the other robot's
+    observation reaches a learner."""
+
+    class Private(ChainEnv):
+        def _obs(self, agent):
+            return self.position if agent == "a" else 0
+
+    model = CQL(Private(), seed=0).learn(500)
+    observations = {"a": 2, "b": 0}
+    assert model.adapter.keys(observations) == [2, 0]
+    assert model.adapter.keys({"a": 2, "b": 0}) == model.adapter.keys({"a": 2, "b": 0})
+    assert sum(model.learners[1].n_s[1:]) == 0, "robot b only ever saw observation 0"
 
 
 def test_topo_nav_keys_are_model_indices():
     env = grid_v0.parallel_env(size=3)
-    adapter = EnvAdapter(env)
-    observations, _ = env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    for _ in range(30):
-        assert adapter.state_key(observations) == env.joint_state
-        assert adapter.key_of_observations(observations) == env.joint_state
-        observations, *_ = env.step({a: int(rng.integers(4)) for a in env.agents})
-        if not env.agents:
-            observations, _ = env.reset()
-    assert adapter.num_states == env.model.num_states
+    for state_key in ("observation", "joint_observation", "state"):
+        adapter = EnvAdapter(env, state_key=state_key)
+        assert adapter.keyed_by == "model" and adapter.key_is_joint_pose
+        observations, _ = env.reset(seed=0)
+        rng = np.random.default_rng(0)
+        for _ in range(30):
+            assert adapter.keys(observations) == [env.joint_state] * 2
+            observations, *_ = env.step({a: int(rng.integers(4)) for a in env.agents})
+            if not env.agents:
+                observations, _ = env.reset()
+        assert adapter.num_states() == env.model.num_states
 
 
 def test_hashed_observations_grow_the_table():
     env = ChainEnv(length=6, obs="float")
     model = CQL(env, seed=0)
-    assert model.adapter.num_states is None and len(model.learners[0].q) == 0
+    assert model.adapter.num_states() is None and len(model.learners[0].q) == 0
     model.learn(200)
-    seen = len(model.adapter._key.index)
+    seen = len(model.learners[0].q)
     assert 1 <= seen <= 6
     model.learn(3_000)
-    grown = len(model.adapter._key.index)
-    assert grown == 6, "every position is reached"
     for learner in model.learners:
-        assert len(learner.q) == len(learner.n_s) == len(learner.history) == grown
+        assert len(learner.q) == len(learner.n_s) == len(learner.history) == 6, "all reached"
+    assert len(model.adapter.key_tables()) == 2, "one numbering per robot"
+
+
+class WithState(ChainEnv):
+    """`state()` says where the chain is; the observations say nothing (always 0)."""
+
+    state_space = spaces.Discrete(4)
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.state_calls = 0
+
+    def _obs(self, agent):
+        return 0
+
+    def state(self):
+        self.state_calls += 1
+        return self.position
 
 
 def test_state_method_and_state_fn_keys():
-    class WithState(ChainEnv):
-        state_space = spaces.Discrete(4)
-
-        def state(self):
-            return self.position
-
-    adapter = EnvAdapter(WithState())
-    assert adapter.keyed_by == "state" and adapter.num_states == 4
+    adapter = EnvAdapter(WithState(), state_key="state")
+    assert adapter.keyed_by == "state" and adapter.num_states() == 4
     adapter.env.reset()
     adapter.env.position = 3
-    assert adapter.state_key() == 3
+    assert adapter.keys({"a": 0, "b": 0}) == [3, 3]
     custom = EnvAdapter(ChainEnv(), state_fn=lambda env: ("pos", env.position))
-    assert custom.keyed_by == "state_fn" and custom.num_states is None
+    assert custom.keyed_by == "state_fn" and custom.num_states() is None
     custom.env.reset()
-    assert custom.state_key() == 0
+    assert custom.keys({}) == [0, 0]
     custom.env.position = 2
-    assert custom.state_key() == 1  # numbered in order of first sight
+    assert custom.keys({}) == [1, 1]  # numbered in order of first sight
+    with pytest.raises(ValueError, match="state_key='state' needs env.state"):
+        EnvAdapter(ChainEnv(), state_key="state")
+    with pytest.raises(ValueError, match="state_key must be one of"):
+        EnvAdapter(ChainEnv(), state_key="states")
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_default_training_never_reads_state(name):
+    """An env's state() is centralised information: by default nothing calls it."""
+    env = WithState()
+    model = ALGORITHMS[name](env, seed=0).learn(500)
+    model.predict({"a": 0, "b": 0})
+    assert env.state_calls == 0
+    keyed = ALGORITHMS[name](WithState(), seed=0, state_key="state")
+    keyed.learn(200)
+    assert keyed.env.state_calls > 0
+    with pytest.raises(ValueError, match="needs the state's value"):
+        keyed.predict({"a": 0, "b": 0})
+    assert set(keyed.predict({"a": 0, "b": 0}, state=2)) == {"a", "b"}
+    with pytest.raises(ValueError, match="state= is only for"):
+        model.predict({"a": 0, "b": 0}, state=2)
 
 
 def test_joint_action_index_round_trip_with_offset_spaces():
@@ -294,35 +353,35 @@ def test_a_mask_allowing_nothing_is_an_error():
 @pytest.mark.parametrize("cls", [CQL, IndependentQ, JointActionQ, CentralQ])
 def test_agents_that_leave_early(cls):
     env = ChainEnv(length=4, leave_early=True)
-    model = cls(env, seed=0).learn(1_000)
+    model = cls(env, seed=0, state_key="joint_observation").learn(1_000)
     assert any(set(step) == {"a"} for step in env.played), "b left before the end"
-    # states without b are keyed after the dense range (a dense key cannot say "absent")
-    assert model.adapter._absent is not None and len(model.adapter._absent.index) >= 1
-    dense = model.adapter.num_states
+    # joint keys without b are numbered after the dense range (a dense key cannot say "absent")
+    dense = model.adapter.num_states()
     assert len(model.learners[0].q) > dense and sum(model.learners[0].n_s[dense:]) > 0
+    own = cls(ChainEnv(length=4, leave_early=True), seed=0).learn(1_000)
+    if cls is not CentralQ:  # each robot keys on its own observation: b's table stops with b
+        assert len(own.learners[0].q) == len(own.learners[1].q) == 4
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"obs": "float"}, {"leave_early": True}], ids=["hashed", "absent-agents"]
+    "kwargs",
+    [{"obs": "float"}, {"leave_early": True, "state_key": "joint_observation"}],
+    ids=["hashed", "absent-agents"],
 )
 def test_save_load_keeps_the_numbering_of_hashed_states(kwargs, tmp_path):
     """Hashed keys are numbered in order of first sight: a loaded model must keep that order,
     or its tables would be read for the wrong states."""
-    model = CQL(ChainEnv(length=5, **kwargs), seed=0).learn(3_000)
+    state_key = kwargs.pop("state_key", None)
+    model = CQL(ChainEnv(length=5, **kwargs), seed=0, state_key=state_key).learn(3_000)
     path = tmp_path / "model.npz"
     model.save(path)
     fresh = ChainEnv(length=5, **kwargs)
     loaded = CQL.load(path, env=fresh)
-    for table in ("_key", "_absent"):
-        original = getattr(model.adapter, table)
-        if hasattr(original, "index"):
-            assert getattr(loaded.adapter, table).index == original.index
+    assert loaded.adapter.key_tables() == model.adapter.key_tables() != {}
     # a state first seen late in training keeps its number, hence its Q row
     env = ChainEnv(length=5, **kwargs)
     env.reset()
     env.position = 3
     observations = {a: env._obs(a) for a in env.possible_agents}
-    assert loaded.adapter.key_of_observations(observations) == model.adapter.key_of_observations(
-        observations
-    )
+    assert loaded.adapter.keys(observations) == model.adapter.keys(observations)
     assert loaded.predict(observations) == model.predict(observations)

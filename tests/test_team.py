@@ -80,7 +80,7 @@ def first_predictions(cls, payoff, steps=1_000):
     for seed in SEEDS:
         env = MatrixGame(payoff)
         model = cls(env, seed=seed, **CLASSIC).learn(steps)
-        assert model.adapter.keyed_by == "observations"
+        assert model.adapter.keyed_by in ("observation", "joint_observation")
         outcomes.append(env.coordinated(model.predict(dict.fromkeys(env.possible_agents, 0))))
     return outcomes
 

@@ -4,14 +4,28 @@
 
 - **joint actions**: the agents' Discrete actions raveled with the first agent most significant
   (an agent that has left contributes 0);
-- **state keys**: ``state_fn(env)`` when given; else ``env.state()`` when the env implements it;
-  else the tuple of every agent's observation. Discrete, MultiDiscrete and small integer Box values
-  are encoded densely (so a topo_nav env's key *is* its model's joint-state index); anything else
-  is hashed into a table that grows as states are seen;
+- **state keys**: what each learner's tables are indexed by, chosen by ``state_key``:
+
+  | ``state_key`` | a learner keys on | information |
+  |---|---|---|
+  | ``"observation"`` (default) | its own robot's observation | decentralised: what the robot sees |
+  | ``"joint_observation"`` | every agent's observation | needs communication (CentralQ's default) |
+  | ``"state"`` | ``env.state()`` | centralised, for comparison only; `predict` needs ``state=`` |
+
+  ``state_fn(env)`` replaces all three with a custom value (centralised like ``"state"``).
+  Discrete, MultiDiscrete and small integer Box values are encoded densely; anything else is
+  hashed into a table that grows as values are seen (one table per learner with
+  ``"observation"``: a robot's numbering depends on its own observations only). With
+  ``"joint_observation"``, when every agent has the same observation space, observations that
+  all agents share (the topo_nav worlds and the belief wrapper give every robot the joint pose)
+  are keyed as one of them, other combinations are numbered after that range;
 - **masks**: ``obs["action_mask"]`` or ``info["action_mask"]`` when present.
 
-An env that exposes an exact tabular model (``env.model`` and ``env.joint_state``, as the topo_nav
-worlds do) is keyed by its model index directly, which is what `env.state()` encodes to anyway.
+`predict(observations)` keys on exactly the observations it is given, never on the env's current
+state. On a bare topo_nav world (the env itself, not a wrapper) every robot observes the joint
+pose, so all three choices give the model's joint-state index; the learn loop then reads it as
+``env.joint_state`` (``keyed_by == "model"``, the fast path the compiled backend also uses). A
+wrapper (e.g. the belief wrapper) changes what the robots observe, so it never gets that path.
 AEC envs go through `pettingzoo.utils.aec_to_parallel` when their metadata says they are
 parallelizable.
 """
@@ -28,6 +42,7 @@ from pettingzoo.utils import BaseParallelWrapper
 from pettingzoo.utils.conversions import aec_to_parallel, aec_to_parallel_wrapper
 
 MAX_DENSE_STATES = 10_000_000
+_ABSENT = object()  # marks an agent without an observation
 
 
 def as_parallel(env: Any) -> ParallelEnv:
@@ -135,10 +150,44 @@ def _observation_part(obs):
     return obs["observation"] if isinstance(obs, dict) and "observation" in obs else obs
 
 
-class EnvAdapter:
-    """The integer view of a PettingZoo env that the tabular learners need."""
+STATE_KEYS = ("observation", "joint_observation", "state")
 
-    def __init__(self, env: Any, state_fn: Callable[[ParallelEnv], Any] | None = None) -> None:
+
+class _SharedKey:
+    """All agents' observations as one key: the dense key of one of them when every agent
+    observes the same value, numbered after that range otherwise (None for an absent agent)."""
+
+    def __init__(self, single: _DenseKey) -> None:
+        self.single = single
+        self.size = None
+        self.others = _HashedKey()
+
+    def __call__(self, values: list) -> int:
+        first = values[0]
+        if first is not None and all(v is first for v in values):
+            return self.single(first)
+        if first is not None and all(v is not None and np.array_equal(v, first) for v in values):
+            return self.single(first)
+        return self.single.size + self.others(values)
+
+
+class EnvAdapter:
+    """The integer view of a PettingZoo env that the tabular learners need.
+
+    Args:
+        env: a ParallelEnv, or an AEC env whose metadata says it is parallelizable.
+        state_key: "observation", "joint_observation" or "state" (module docstring).
+        state_fn: ``state_fn(env) -> value`` replaces the state key.
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        state_fn: Callable[[ParallelEnv], Any] | None = None,
+        state_key: str = "observation",
+    ) -> None:
+        if state_key not in STATE_KEYS:
+            raise ValueError(f"state_key must be one of {STATE_KEYS}, got {state_key!r}")
         self.env = as_parallel(env)
         self.agents: list[str] = list(self.env.possible_agents)
         counts = []
@@ -152,19 +201,33 @@ class EnvAdapter:
         self.strides = tuple(int(x) for x in np.cumprod((1,) + self.action_counts[::-1])[-2::-1])
         self.num_joint_actions = int(np.prod(self.action_counts))
         self.state_fn = state_fn
-        self.model = getattr(self.env, "model", None)
-        # only the raw env: a wrapper (e.g. the belief wrapper) changes what the robots observe
-        self._model_keyed = (
-            state_fn is None
-            and self.model is not None
-            and self.env is self.env.unwrapped
-            and hasattr(self.env, "joint_state")
+        self.state_key_source = "state_fn" if state_fn is not None else state_key
+        base = self.env.unwrapped
+        # the exact model of the world underneath (wrapped or not): ground truth for metrics
+        self.model = getattr(base, "model", None) if hasattr(base, "joint_state") else None
+        if state_fn is None and state_key == "state" and not self._implements_state():
+            raise ValueError(
+                f"state_key='state' needs env.state(), which {type(base).__name__} does not "
+                "implement; use state_key='observation'"
+            )
+        # a bare topo_nav world: every agent observes the joint pose, which is env.state() too
+        self.keyed_by = (
+            "model" if state_fn is None and self._bare_world() else self.state_key_source
         )
-        self.keyed_by = "state_fn" if state_fn else self._choose_key_source()
-        self._key = self._make_key()
-        self._absent: _HashedKey | None = None  # states with agents gone (dense keys only)
+        self._keys = self._make_keys()
+        self._absent: _HashedKey | None = None  # joint keys with agents gone (dense keys only)
 
     # ------------------------------------------------------------------ state keys
+    def _bare_world(self) -> bool:
+        from_world = self.model is not None and self.env is self.env.unwrapped
+        return from_world and all(
+            _integer_values(self.env.observation_space(a)) is not None
+            and np.array_equal(
+                _integer_values(self.env.observation_space(a))[1], self.model.pose_counts
+            )
+            for a in self.agents
+        )
+
     def _implements_state(self) -> bool:
         """Whether some layer of the env defines `state()` (pass-through wrappers do not count)."""
         env = self.env
@@ -176,62 +239,116 @@ class EnvAdapter:
             env = env.aec_env.unwrapped
         return type(env).state is not ParallelEnv.state and type(env).state is not AECEnv.state
 
-    def _choose_key_source(self) -> str:
-        if self._model_keyed:
-            return "model"
-        return "state" if self._implements_state() else "observations"
-
-    def _make_key(self):
-        if self.keyed_by == "model":
-            return _DenseKey(np.zeros(self.model.num_robots), np.array(self.model.pose_counts))
-        if self.keyed_by == "state":
-            space = getattr(self.env, "state_space", None)
-            dense = _integer_values(space) if space is not None else None
-        elif self.keyed_by == "observations":
-            parts = [_integer_values(self.env.observation_space(a)) for a in self.agents]
-            dense = None
-            if all(p is not None for p in parts):
-                dense = (
-                    np.concatenate([p[0] for p in parts]),
-                    np.concatenate([p[1] for p in parts]),
-                )
-        else:
-            dense = None
+    def _dense(self, space) -> _DenseKey | None:
+        dense = _integer_values(space) if space is not None else None
         if dense is not None and np.prod(dense[1].astype(float)) <= MAX_DENSE_STATES:
             return _DenseKey(*dense)
-        return _HashedKey()
+        return None
+
+    def _make_keys(self) -> list:
+        """One key function per agent ("observation") or one for the team (the others)."""
+        if self.keyed_by == "model":
+            return [_DenseKey(np.zeros(self.model.num_robots), np.array(self.model.pose_counts))]
+        if self.keyed_by == "state_fn":
+            return [_HashedKey()]
+        if self.keyed_by == "state":
+            return [self._dense(getattr(self.env, "state_space", None)) or _HashedKey()]
+        spaces = [self.env.observation_space(a) for a in self.agents]
+        if self.keyed_by == "observation":
+            shared: dict[str, _DenseKey | None] = {}  # equal spaces share one (stateless) key
+            keys = []
+            for space in spaces:
+                if repr(space) not in shared:
+                    shared[repr(space)] = self._dense(space)
+                keys.append(shared[repr(space)] or _HashedKey())
+            return keys
+        if all(repr(space) == repr(spaces[0]) for space in spaces):
+            single = self._dense(spaces[0])
+            if single is not None:
+                return [_SharedKey(single)]
+        parts = [_integer_values(space) for space in spaces]
+        if all(p is not None for p in parts):
+            low = np.concatenate([p[0] for p in parts])
+            sizes = np.concatenate([p[1] for p in parts])
+            if np.prod(sizes.astype(float)) <= MAX_DENSE_STATES:
+                return [_DenseKey(low, sizes)]
+        return [_HashedKey()]
 
     @property
-    def num_states(self) -> int | None:
-        """Number of state keys when they are dense, None when they grow as seen."""
-        return self._key.size
+    def per_agent(self) -> bool:
+        """Whether every agent has a key of its own (``state_key="observation"``)."""
+        return self.keyed_by == "observation"
 
-    def state_key(self, observations: dict | None = None) -> int:
-        """The key of the env's current state (or of `observations`, when keyed by them)."""
-        if self._model_keyed:
-            return self.env.joint_state
+    @property
+    def key_is_joint_pose(self) -> bool:
+        """Whether every learner's key is the exact model's index of the joint pose its robot
+        observes (bare topo_nav worlds, and wrappers whose agents observe a joint pose)."""
+        if self.model is None or self.keyed_by not in ("model", "observation", "joint_observation"):
+            return False
+        counts = [int(c) for c in self.model.pose_counts]
+        for key in self._keys:
+            single = key.single if isinstance(key, _SharedKey) else key
+            if not isinstance(single, _DenseKey) or single.sizes != counts or any(single.low):
+                return False
+        if self.keyed_by == "joint_observation":
+            return isinstance(self._keys[0], _SharedKey)
+        return True
+
+    def num_states(self, agent: int = 0) -> int | None:
+        """Number of state keys of `agent`'s learner when dense, None when they grow as seen."""
+        key = self._keys[agent if self.per_agent else 0]
+        return key.single.size if isinstance(key, _SharedKey) else key.size
+
+    def keys(self, observations: dict) -> list[int | None]:
+        """Each agent's state key (None for an agent without an observation), from the
+        observations alone ("state" and `state_fn` keys read the adapter's env instead)."""
+        if self.keyed_by == "observation":
+            out: list[int | None] = []
+            last_obs = last_fn = last = None
+            for agent, fn in zip(self.agents, self._keys, strict=True):
+                obs = observations.get(agent, _ABSENT)
+                if obs is _ABSENT:
+                    out.append(None)
+                    continue
+                obs = _observation_part(obs)
+                if obs is not last_obs or fn is not last_fn:  # agents often share one array
+                    last_obs, last_fn, last = obs, fn, fn(obs)
+                out.append(last)
+            return out
+        return [self.team_key(observations)] * len(self.agents)
+
+    def team_key(self, observations: dict | None = None, state: Any = None) -> int:
+        """The one key of the team's modes: from `observations` ("model", "joint_observation"),
+        from `state` when given, else from the adapter's env ("state", `state_fn`)."""
+        key = self._keys[0]
+        if state is not None:
+            return key(state)
         if self.keyed_by == "state_fn":
-            return self._key(self.state_fn(self.env))
+            return key(self.state_fn(self.env))
         if self.keyed_by == "state":
-            return self._key(self.env.state())
-        return self.key_of_observations(observations)
-
-    def key_of_observations(self, observations: dict) -> int:
-        """State key from observations alone (for `predict`)."""
+            return key(self.env.state())
         if self.keyed_by == "model":
-            agent = next(iter(observations))
-            return self._key(_observation_part(observations[agent]))
-        if self.keyed_by != "observations":
-            return self.state_key()
-        if len(observations) < len(self.agents):
+            for agent in self.agents:
+                if agent in observations:
+                    return key(_observation_part(observations[agent]))
+            raise ValueError("observations are empty: the state key needs some agent's")
+        if self.keyed_by == "observation":
+            raise ValueError("state_key='observation' keys every agent on its own: use keys()")
+        if len(observations) < len(self.agents) and not isinstance(key, _SharedKey):
             return self._key_with_absent_agents(observations)
-        values = [_observation_part(observations[a]) for a in self.agents]
-        if isinstance(self._key, _DenseKey):
-            return self._key(np.concatenate([np.ravel(v) for v in values]))
-        return self._key(values)
+        values = [
+            _observation_part(observations[a]) if a in observations else None for a in self.agents
+        ]
+        if isinstance(key, _DenseKey):
+            return key(np.concatenate([np.ravel(v) for v in values]))
+        return key(values)
+
+    def model_state(self) -> int:
+        """The joint-state index of the world underneath (ground truth for metrics only)."""
+        return self.env.unwrapped.joint_state
 
     def _key_with_absent_agents(self, observations: dict) -> int:
-        """Agents that left early have no observation: such states are numbered apart.
+        """Agents that left early have no observation: such joint keys are numbered apart.
 
         A dense key cannot say "absent", so these states are hashed (None for an absent agent)
         and numbered after the dense range; with hashed keys None simply stands in for the
@@ -242,11 +359,12 @@ class EnvAdapter:
         values = [
             _observation_part(observations[a]) if a in observations else None for a in self.agents
         ]
-        if not isinstance(self._key, _DenseKey):
-            return self._key(values)
+        key = self._keys[0]
+        if not isinstance(key, _DenseKey):
+            return key(values)
         if self._absent is None:
             self._absent = _HashedKey()
-        return self._key.size + self._absent(values)
+        return key.size + self._absent(values)
 
     # ------------------------------------------------------------------ actions and masks
     def joint_index(self, actions: dict) -> int:
@@ -272,29 +390,40 @@ class EnvAdapter:
             return np.asarray(info["action_mask"], dtype=bool)
         return None
 
+    def _hashed_tables(self) -> dict[str, _HashedKey]:
+        tables = {}
+        for i, key in enumerate(self._keys):
+            if isinstance(key, _HashedKey):
+                tables[f"hashed{i}"] = key
+            elif isinstance(key, _SharedKey):
+                tables[f"shared{i}"] = key.others
+        if self._absent is not None:
+            tables["absent"] = self._absent
+        return tables
+
     def key_tables(self) -> dict:
         """The numbering of hashed state keys (JSON-ready), so a saved model keeps it."""
-        out = {}
-        for name, table in (("hashed", self._key), ("absent", self._absent)):
-            if isinstance(table, _HashedKey) and table.index:
-                out[name] = [_encode(key) for key in table.index]  # in index order
-        return out
+        return {
+            name: [_encode(key) for key in table.index]  # in index order
+            for name, table in self._hashed_tables().items()
+            if table.index
+        }
 
     def load_key_tables(self, tables: dict) -> None:
+        if "absent" in tables:
+            self._absent = _HashedKey()
+        known = self._hashed_tables()
         for name, keys in tables.items():
-            table = _HashedKey()
-            table.index = {_decode(key): i for i, key in enumerate(keys)}
-            if name == "hashed" and isinstance(self._key, _HashedKey):
-                self._key = table
-            elif name == "absent":
-                self._absent = table
+            if name not in known:
+                raise ValueError(f"the saved state-key table {name!r} does not fit this env's keys")
+            known[name].index = {_decode(key): i for i, key in enumerate(keys)}
 
     def signature(self) -> dict:
-        """What a saved model must match: agents and spaces."""
+        """What a saved model must match: agents, spaces and the state keys."""
         return {
             "agents": self.agents,
             "action_counts": list(self.action_counts),
             "observation_spaces": [repr(self.env.observation_space(a)) for a in self.agents],
             "keyed_by": self.keyed_by,
-            "num_states": self.num_states,
+            "num_states": [self.num_states(k) for k in range(len(self._keys))],
         }

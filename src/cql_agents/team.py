@@ -55,12 +55,18 @@ class TabularTeam:
         replay: after each real update, eq. 5 again on this many transitions of the robot's
             replay buffer (`cql_agents.replay`, a fixed quasi-random order; 0: online only).
         buffer_size: transitions each robot's replay buffer keeps (the most recent).
-        state_fn: ``state_fn(env) -> value`` replaces the state key (see `cql_agents.adapters`).
+        state_key: what each learner's tables are keyed by: "observation" (its own robot's
+            observation, the default: decentralised), "joint_observation" (every agent's:
+            needs communication; `CentralQ`'s default) or "state" (``env.state()``: centralised
+            information, for comparison only; `predict` then needs ``state=``). See
+            `cql_agents.adapters`.
+        state_fn: ``state_fn(env) -> value`` replaces the state key (centralised, like "state").
         backend: "python", or "numba" for envs with an exact model (needs the ``[fast]`` extra).
     """
 
     learner_class: type[TabularLearner] = TabularLearner
     central = False
+    default_state_key = "observation"
     saved_before: dict[str, Any] = {"replay": 0}  # `load`: values of options added later
 
     def __init__(
@@ -80,10 +86,12 @@ class TabularTeam:
         temperature_power: float = 0.0,
         replay: int = 4,
         buffer_size: int = 1_000_000,
+        state_key: str | None = None,
         state_fn: Callable | None = None,
         backend: str = "python",
     ) -> None:
-        self.adapter = EnvAdapter(env, state_fn)
+        state_key = self.default_state_key if state_key is None else state_key
+        self.adapter = EnvAdapter(env, state_fn, state_key)
         self.env = self.adapter.env
         model = self.adapter.model
         gamma = (model.gamma if model is not None else 0.95) if gamma is None else gamma
@@ -109,6 +117,7 @@ class TabularTeam:
             "temperature_power": temperature_power,
             "replay": check_count("replay", replay, 0),
             "buffer_size": check_count("buffer_size", buffer_size, 1),
+            "state_key": state_key,
             **self._extra_hyperparameters(),
         }
         self.step_size = StepSize(omega, alpha)
@@ -137,7 +146,7 @@ class TabularTeam:
         self.num_timesteps = 0
         self.logger = Logger()
         self._optimal: np.ndarray | None = None
-        self._last_key: int | None = None
+        self._last_keys: list[int | None] | None = None
         self._env_needs_reset = True
 
     def _extra_hyperparameters(self) -> dict[str, Any]:
@@ -150,7 +159,7 @@ class TabularTeam:
         return self.learner_class(
             k,
             self.adapter.action_counts,
-            self.adapter.num_states or 0,
+            self.adapter.num_states(k) or 0,
             rng,
             self.hyperparameters["gamma"],
             self.hyperparameters["q_init"],
@@ -163,11 +172,19 @@ class TabularTeam:
         )
 
     # ------------------------------------------------------------------ acting
-    def _key(self, key: int) -> int:
-        if key >= len(self.learners[0].q):
-            for learner in self.learners:
+    def _keys_of(self, observations: dict) -> list[int | None]:
+        """Each learner's state key of `observations` (CentralQ's one controller: the first
+        agent's), its tables grown to hold it."""
+        keys = self.adapter.keys(observations)
+        if self.central:
+            keys = [next((key for key in keys if key is not None), None)]
+        return self._grow(keys)
+
+    def _grow(self, keys: list[int | None]) -> list[int | None]:
+        for learner, key in zip(self.learners, keys, strict=True):
+            if key is not None and key >= len(learner.q):
                 learner.ensure_states(key + 1)
-        return key
+        return keys
 
     def _allowed(self, agent: str, observations: dict, infos: dict | None) -> list[int] | None:
         mask = self.adapter.mask(agent, observations, infos)
@@ -180,7 +197,7 @@ class TabularTeam:
 
     def _decide(
         self,
-        key: int,
+        keys: list[int | None],
         observations: dict,
         infos: dict | None,
         explore: bool,
@@ -192,7 +209,7 @@ class TabularTeam:
         if live is not None and len(live) < len(observations):
             observations = {a: o for a, o in observations.items() if a in live}
         if self.central:
-            joint = self.learners[0].act(key, self._joint_allowed(observations, infos), explore)
+            joint = self.learners[0].act(keys[0], self._joint_allowed(observations, infos), explore)
             own = self.adapter.own_actions(joint)
             return {
                 a: own[i] + starts[i]
@@ -200,7 +217,9 @@ class TabularTeam:
                 if a in observations
             }
         actions = {}
-        for agent, learner, start in zip(self.adapter.agents, self.learners, starts, strict=True):
+        for agent, learner, start, key in zip(
+            self.adapter.agents, self.learners, starts, keys, strict=True
+        ):
             obs = observations.get(agent, _ABSENT)
             if obs is _ABSENT:
                 continue
@@ -232,21 +251,13 @@ class TabularTeam:
             )
         ]
 
-    def _observed_key(self, observations: dict) -> int:
-        """State key of `observations` for the custom loop (`act`/`observe`).
-
-        Model-keyed envs are keyed by their observations (the joint pose) rather than by the
-        adapter's env, so a loop may step another instance of the same world. Envs keyed by
-        ``env.state()`` or a `state_fn` are read from the env the team was built with.
-        """
-        if self.adapter.keyed_by == "model":
-            return self.adapter.key_of_observations(observations)
-        return self.adapter.state_key(observations)
-
     def act(self, observations: dict, infos: dict | None = None) -> dict[str, int]:
-        """Actions for a training step (exploration on); pair each call with `observe`."""
-        self._last_key = self._key(self._observed_key(observations))
-        return self._decide(self._last_key, observations, infos, explore=True)
+        """Actions for a training step (exploration on); pair each call with `observe`.
+
+        Keys come from `observations` (so a loop may step another instance of the same world),
+        except with ``state_key="state"`` or a `state_fn`, read from the team's env."""
+        self._last_keys = self._keys_of(observations)
+        return self._decide(self._last_keys, observations, infos, explore=True)
 
     def observe(
         self,
@@ -258,30 +269,47 @@ class TabularTeam:
         truncations: dict,
     ) -> None:
         """Learn from one transition (truncation bootstraps, termination does not)."""
-        key = self._last_key
-        if key is None:
-            key = self._key(self._observed_key(observations))
-        next_key = self._key(self._observed_key(next_observations))
-        self._update(key, self.adapter.joint_index(actions), rewards, next_key, terminations)
-        self._last_key = None
+        keys = self._last_keys
+        if keys is None:
+            keys = self._keys_of(observations)
+        next_keys = self._keys_of(next_observations)
+        self._update(keys, self.adapter.joint_index(actions), rewards, next_keys, terminations)
+        self._last_keys = None
 
-    def _update(self, key: int, joint: int, rewards: dict, next_key: int, terminations: dict):
+    def _update(
+        self,
+        keys: list[int | None],
+        joint: int,
+        rewards: dict,
+        next_keys: list[int | None],
+        terminations: dict,
+    ) -> None:
         if self.central:
             reward = next(iter(rewards.values()))
-            self.learners[0].observe(key, joint, reward, next_key, any(terminations.values()))
-        else:
-            for agent, learner in zip(self.adapter.agents, self.learners, strict=True):
-                if agent in rewards:
-                    learner.observe(
-                        key, joint, rewards[agent], next_key, bool(terminations.get(agent))
-                    )
+            next_key = next_keys[0]
+            ended = any(terminations.values()) or next_key is None
+            self.learners[0].observe(
+                keys[0], joint, reward, keys[0] if next_key is None else next_key, ended
+            )
+            return
+        for agent, learner, key, next_key in zip(
+            self.adapter.agents, self.learners, keys, next_keys, strict=True
+        ):
+            if agent in rewards and key is not None:
+                # no next observation: nothing to bootstrap from, as at a termination
+                if next_key is None:
+                    learner.observe(key, joint, rewards[agent], key, True)
+                else:
+                    terminated = bool(terminations.get(agent))
+                    learner.observe(key, joint, rewards[agent], next_key, terminated)
 
     def predict(
         self, observations: dict, deterministic: bool = True, state: Any = None
     ) -> dict[str, int]:
         """Each robot's action, exploration off: BAP keeps the learned convention.
 
-        `state` gives the state key's source value for envs keyed by ``env.state()``.
+        Keys come from exactly the `observations` given. `state` is the key's source value
+        when the team is keyed by ``env.state()`` or a `state_fn` (then required).
         """
         for agent, obs in observations.items():
             if agent not in self.adapter.agents:
@@ -289,17 +317,27 @@ class TabularTeam:
             space = self.env.observation_space(agent)
             if not space.contains(obs):
                 raise ValueError(f"observation of {agent} is outside {space}: {obs!r}")
+        centralised = self.adapter.keyed_by in ("state", "state_fn")
+        if centralised and state is None:
+            raise ValueError(
+                f"this model is keyed by {self.adapter.keyed_by} (centralised information): "
+                "predict(observations, state=...) needs the state's value"
+            )
+        if state is not None and not centralised:
+            raise ValueError(
+                f"state= is only for models keyed by env.state() or a state_fn; this one is keyed "
+                f"by {self.adapter.keyed_by!r} and uses the observations alone"
+            )
         if state is not None:
-            key = self.adapter._key(state)
+            keys = self._grow([self.adapter.team_key(state=state)] * len(self.learners))
         else:
-            key = self.adapter.key_of_observations(observations)
-        key = self._key(key)
+            keys = self._keys_of(observations)
         streams = [learner.stream for learner in self.learners]
         if deterministic:
             for learner, stream in zip(self.learners, self._predict_streams, strict=True):
                 learner.stream = stream
         try:
-            return self._decide(key, observations, None, explore=not deterministic)
+            return self._decide(keys, observations, None, explore=not deterministic)
         finally:
             for learner, stream in zip(self.learners, streams, strict=True):
                 learner.stream = stream
@@ -324,7 +362,7 @@ class TabularTeam:
 
             return learn_compiled(self, total_timesteps, callback, log_interval, progress_bar)
         model = self.adapter.model
-        if self._optimal is None and model is not None and self.adapter.keyed_by == "model":
+        if self._optimal is None and model is not None:
             self._optimal = optimal_action_mask(model)
         env, adapter = self.env, self.adapter
         if self._env_needs_reset:
@@ -336,24 +374,32 @@ class TabularTeam:
         progress = _Progress(total_timesteps) if progress_bar else None
         optimal = self._optimal
         learners, num_learners = self.learners, len(self.learners)
-        state_key, ensure, decide, update = adapter.state_key, self._key, self._decide, self._update
-        joint_index = adapter.joint_index
-        key = ensure(state_key(observations))
-        self._last_key = None  # `learn` keys transitions itself; a custom loop's `act` is void
+        decide, update, joint_index = self._decide, self._update, adapter.joint_index
+        world = env.unwrapped  # the exact model's true state: ground truth for the metric only
+        if adapter.keyed_by == "model":  # the joint pose every robot observes is the world's state
+
+            def keys_of(_observations: dict) -> list[int | None]:
+                return [world.joint_state] * num_learners
+
+        else:
+            keys_of = self._keys_of
+        keys = keys_of(observations)
+        self._last_keys = None  # `learn` keys transitions itself; a custom loop's `act` is void
         for _ in range(total_timesteps):
-            actions = decide(key, observations, infos, True, env.agents)
+            actions = decide(keys, observations, infos, True, env.agents)
             stats.decisions += num_learners
             for learner in learners:
                 if not learner.explored:
                     stats.coordinated += 1
+            true_state = world.joint_state if optimal is not None else 0
             next_observations, rewards, terminations, truncations, infos = env.step(actions)
             joint = joint_index(actions)
-            if optimal is not None and optimal[key, joint]:
+            if optimal is not None and optimal[true_state, joint]:
                 stats.optimal += 1
             # `observe`, with the keys of the env being stepped
-            next_key = ensure(state_key(next_observations))
-            update(key, joint, rewards, next_key, terminations)
-            key = next_key
+            next_keys = keys_of(next_observations)
+            update(keys, joint, rewards, next_keys, terminations)
+            keys = next_keys
             reward = next(iter(rewards.values()))
             self._episode_return += reward
             self._cumulative += reward
@@ -370,7 +416,7 @@ class TabularTeam:
                 self._episodes += 1
                 self._episode_return = 0.0
                 observations, infos = env.reset()
-                key = ensure(state_key(observations))
+                keys = keys_of(observations)
             if self.num_timesteps % log_interval == 0:
                 now = time.perf_counter()
                 row = self._log_row(stats, now - start, stats.steps / max(now - tick, 1e-9))
@@ -439,7 +485,16 @@ class TabularTeam:
         # files saved before a hyperparameter existed were made with its old behaviour
         hyper = {**cls.saved_before, **meta["hyperparameters"], **overrides}
         team = cls(env, **hyper)
-        saved, current = meta["signature"], team.adapter.signature()
+        saved, current = dict(meta["signature"]), team.adapter.signature()
+        if isinstance(saved.get("num_states"), int | None):  # files from before per-robot keys
+            saved["num_states"] = [saved.get("num_states")]
+        if saved.get("keyed_by") in ("observations", "state") and "state_key" not in hyper:
+            raise ValueError(
+                f"{path} was keyed by {saved['keyed_by']!r} under the old rule (env.state() "
+                "whenever an env had one, else all agents' observations together); keys now come "
+                "from each robot's own observation: retrain it, or load it with "
+                "state_key='state' / 'joint_observation' if that reproduces its keys"
+            )
         for field_name in current:
             if saved.get(field_name) != current[field_name]:
                 raise ValueError(
