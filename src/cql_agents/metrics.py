@@ -95,6 +95,7 @@ class Evaluation:
     collision_rate: float  # episodes with at least one collision
     mean_discounted_return: float
     mean_length: float
+    return_standard_error: float = math.nan  # sample std of the returns (ddof=1) / sqrt(n)
 
     def coordinated(self, optimal_value: float | None, success: float = 0.99, ratio: float = 0.98):
         """The benchmark criterion: success >= 99% and return >= 98% of V*(start)."""
@@ -105,7 +106,11 @@ class Evaluation:
 
 
 def evaluate(policy, env, episodes: int = 200, seed: int = 0, gamma: float | None = None):
-    """Run `episodes` episodes of ``policy.predict`` on the ParallelEnv `env`."""
+    """Run `episodes` episodes of ``policy.predict`` on the ParallelEnv `env`.
+
+    Episode ``i`` starts with ``env.reset(seed=seed + i)``, so policies evaluated with the same
+    `seed` face the same starts and random streams (common random numbers: under the belief
+    wrapper the sensor's draws too), and their returns can be compared episode by episode."""
     model = getattr(env.unwrapped, "model", None)
     gamma = gamma if gamma is not None else (model.gamma if model is not None else 0.95)
     successes = collided = 0
@@ -131,4 +136,5 @@ def evaluate(policy, env, episodes: int = 200, seed: int = 0, gamma: float | Non
         collided / episodes,
         float(np.mean(returns)),
         float(np.mean(lengths)),
+        float(np.std(returns, ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.nan,
     )

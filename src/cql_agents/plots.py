@@ -22,6 +22,8 @@ PANELS = (
     ("coordination_probability", "probability of coordination"),
     ("eval_return_ratio", "greedy return / V*"),
 )
+# under sensor noise the reference is Q*-MLS on the same episodes, not V*
+REFERENCE_PANEL = ("eval_reference_ratio", "greedy return / Q*-MLS's")
 
 
 def _pyplot():
@@ -94,9 +96,21 @@ def _plot_run(run_dir: Path, path: Path) -> Path:
     return path
 
 
+def _reference_lines(runs: dict) -> dict[str, float] | None:
+    """Q*-MLS (1) and QMDP as shares of Q*-MLS's return, when the runs have references."""
+    summaries = [s for members in runs.values() for _, s in members]
+    if not summaries or not all(s.get("references") for s in summaries):
+        return None
+    refs = summaries[0]["references"]["eval"]
+    q_mls = refs["q_mls"]["mean_discounted_return"]
+    return {"Q*-MLS": 1.0, "QMDP": refs["qmdp"]["mean_discounted_return"] / q_mls}
+
+
 def _plot_curves(world: str, runs: dict, path: Path) -> Path:
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(14, 3.8))
+    references = _reference_lines(runs)
+    panels = PANELS if references is None else (*PANELS[:2], REFERENCE_PANEL)
+    fig, axes = plt.subplots(1, len(panels), figsize=(14, 3.8))
     algos = []
     for index, ((algo, steps), members) in enumerate(runs.items()):
         algos.append(algo)
@@ -106,8 +120,8 @@ def _plot_curves(world: str, runs: dict, path: Path) -> Path:
             if len(runs) == 1 or len({a for a, _ in runs}) == len(runs)
             else f"{algo} {steps:,} ({len(members)})"
         )
-        steps_logged, bands = curves([d for d, _ in members], [column for column, _ in PANELS])
-        for ax, (column, _) in zip(axes, PANELS, strict=True):
+        steps_logged, bands = curves([d for d, _ in members], [column for column, _ in panels])
+        for ax, (column, _) in zip(axes, panels, strict=True):
             mean, low, high = bands[column]
             keep = ~np.isnan(mean)
             if not keep.any():
@@ -118,10 +132,14 @@ def _plot_curves(world: str, runs: dict, path: Path) -> Path:
             style = {"marker": "o"} if len(x) < 3 else {}
             ax.plot(x, mean, color=colour, label=label, **style)
             ax.fill_between(x, low, high, color=colour, alpha=0.2, linewidth=0)
-    for ax, (column, ylabel) in zip(axes, PANELS, strict=True):
+    for ax, (column, ylabel) in zip(axes, panels, strict=True):
         _steps_axis(ax)
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
+        if column == REFERENCE_PANEL[0]:
+            for (name, value), style in zip(references.items(), ("--", ":"), strict=True):
+                ax.axhline(value, color="black", linestyle=style, linewidth=1, label=name)
+            ax.axhline(0.95, color="grey", linewidth=0.8, label="95% of Q*-MLS (target)")
         low, high = ax.get_ylim()
         if column == "eval_return_ratio" and (low < -1 or high > 1.2):
             ax.set_ylim(max(low, -1), min(high, 1.2))  # a failing learner would squash the rest

@@ -22,10 +22,22 @@ import numpy as np
 
 from cql_agents.bench import registry
 from cql_agents.bench.backends import execute
-from cql_agents.bench.runs import RunSpec, read_metrics, read_summary
+from cql_agents.bench.runs import REFERENCE_SHARE, RunSpec, read_metrics, read_summary
 
 # default step budgets per run (override with --steps)
-PAPER = {"grid-2x2": 20_000, "grid-3x3": 100_000, "maze-belief": 300_000}
+PAPER = {"grid-2x2": 20_000, "grid-3x3": 100_000, "maze-belief": 5_000_000}
+# default run options per world (options given by the caller win): the belief maze needs
+# millions of steps (the compiled backend) and hundreds of evaluation episodes (SE ~2% of Q*-MLS,
+# ~1% for the final evaluation)
+WORLD_OPTIONS = {
+    "maze-belief": {
+        "backend": "numba",
+        "eval_interval": 250_000,
+        "eval_episodes": 500,
+        "final_episodes": 3_000,
+    },
+}
+STEADY_SUCCESS = 0.97  # "stays coordinated": no later evaluation below this success rate
 PAPER_FIGURES = {"grid-2x2": "Fig. 4", "grid-3x3": "Fig. 5", "maze-belief": "Fig. 7"}
 COMPARE = {"grid-2x2": 20_000, "grid-3x3": 100_000, "maze": 300_000, "maze-belief": 300_000}
 EXPERIMENTS = ("paper", "compare")
@@ -52,10 +64,14 @@ def _worlds(defaults: dict, env: str | None) -> dict:
     return {env: defaults[env]}
 
 
-def _options(algo: str, options: dict, learner_backend: str | None) -> dict:
-    options = dict(options)
-    if learner_backend and learner_backend != "python" and registry.ALGOS[algo].family == "tabular":
+def _options(world: str, algo: str, options: dict, learner_backend: str | None) -> dict:
+    tabular = registry.ALGOS[algo].family == "tabular"
+    defaults = {k: v for k, v in WORLD_OPTIONS.get(world, {}).items() if tabular or k != "backend"}
+    options = {**defaults, **options}
+    if learner_backend and tabular:
         options["backend"] = learner_backend
+    if options.get("backend") == "python":
+        del options["backend"]  # the default: the same run id as without the option
     return options
 
 
@@ -80,7 +96,7 @@ def specs_for(
         registry.algo_entry(algo)
     options = options or {}
     return [
-        RunSpec(world, algo, seed, steps or budget, _options(algo, options, learner_backend))
+        RunSpec(world, algo, seed, steps or budget, _options(world, algo, options, learner_backend))
         for world, budget in worlds.items()
         for algo in algos
         for seed in range(seeds)
@@ -209,10 +225,24 @@ def coordination_cell(summaries: Sequence[dict]) -> str:
     return f"{_fmt_steps(median, final)} (worst {worst_text})"
 
 
-def table_row(algo: str, steps: int, summaries: Sequence[dict]) -> dict:
+def stays_coordinated(rows: Sequence[dict], success: float = STEADY_SUCCESS) -> bool | None:
+    """Whether every evaluation after the first coordinated one (success >= 99%, return >= 98%
+    of V*) kept a success rate >= `success`; None when no evaluation coordinated."""
+    evaluated = [r for r in rows if not math.isnan(r.get("eval_success_rate", math.nan))]
+    for i, row in enumerate(evaluated):
+        if row["eval_success_rate"] >= 0.99 and row.get("eval_return_ratio", 1.0) >= 0.98:
+            return all(later["eval_success_rate"] >= success for later in evaluated[i + 1 :])
+    return None
+
+
+def table_row(algo: str, steps: int, runs: Sequence[tuple[Path, dict]]) -> dict:
+    summaries = [s for _, s in runs]
     final = [s["final_evaluation"] for s in summaries]
     ratios = [f["return_ratio"] for f in final if f.get("return_ratio") is not None]
-    return {
+    metrics = [read_metrics(Path(d) / "metrics.csv") for d, _ in runs]
+    ends = [t[-1]["coordination_probability"] for t in metrics if t]
+    steady = [stays_coordinated(t) for t in metrics]
+    row = {
         "algo": algo,
         "budget": steps,
         "seeds": len(summaries),
@@ -220,26 +250,63 @@ def table_row(algo: str, steps: int, summaries: Sequence[dict]) -> dict:
         "success_rate": float(np.mean([f["success_rate"] for f in final])),
         "collision_rate": float(np.mean([f["collision_rate"] for f in final])),
         "return_ratio": float(np.mean(ratios)) if ratios else math.nan,
+        "final_coordination_probability": float(np.nanmean(ends)) if ends else math.nan,
+        "stays_coordinated": sum(v is True for v in steady),
+        "coordinated_seeds": sum(v is not None for v in steady),
         "wall_time": float(np.mean([s["wall_time"] for s in summaries])),
         "steps_per_second": float(np.mean([s["steps_per_second"] for s in summaries])),
     }
+    if all(s.get("references") for s in summaries):
+        shares = [f["reference_ratio"] for f in final]
+        reached = [s["steps_to_reference"] or math.inf for s in summaries]
+        row["reference_ratio"] = float(np.mean(shares))
+        row["at_reference"] = sum(r >= REFERENCE_SHARE for r in shares)
+        row["steps_to_reference"] = float(np.median(reached))  # inf: most seeds never
+        row["reached_reference"] = sum(not math.isinf(r) for r in reached)
+        refs = summaries[0]["references"]["final"]
+        row["qmdp_ratio"] = (
+            refs["qmdp"]["mean_discounted_return"] / refs["q_mls"]["mean_discounted_return"]
+        )
+    return row
 
 
 HEADER = (
     "| algo | steps/run | seeds | steps to coordination: median (worst seed) | final success "
-    "| collision rate | return / V* | wall time/run | steps/s |\n"
-    "|---|---:|---:|---|---:|---:|---:|---:|---:|"
+    "| collision rate | return / V* | coordination prob. (end) | stays coordinated "
+    "| wall time/run | steps/s |\n"
+    "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|"
+)
+REFERENCE_HEADER = (
+    "| algo | seeds | final return / Q*-MLS (mean) | seeds with final >= {share:.0%} Q*-MLS "
+    "| first evaluation >= {share:.0%} Q*-MLS: median (seeds reaching it) | QMDP / Q*-MLS |\n"
+    "|---|---:|---:|---:|---|---:|"
 )
 
 
 def compare_table(groups: dict[tuple[str, int], list[tuple[Path, dict]]]) -> str:
-    """A markdown table, one row per (algo, budget)."""
-    lines = [HEADER]
+    """A markdown table, one row per (algo, budget); under sensor noise a second table against
+    the reference planners (Q*-MLS, QMDP) evaluated on the same episodes."""
+    lines, reference_lines = [HEADER], []
     for (algo, steps), runs in groups.items():
-        r = table_row(algo, steps, [s for _, s in runs])
+        r = table_row(algo, steps, runs)
         lines.append(
             f"| {algo} | {steps:,} | {r['seeds']} | {r['steps_to_coordination']} "
             f"| {r['success_rate']:.1%} | {r['collision_rate']:.1%} | {r['return_ratio']:.3f} "
+            f"| {r['final_coordination_probability']:.3f} "
+            f"| {r['stays_coordinated']}/{r['coordinated_seeds']} "
             f"| {r['wall_time']:.1f} s | {r['steps_per_second']:,.0f} |"
         )
-    return "\n".join(lines)
+        if "reference_ratio" in r:
+            if not reference_lines:
+                reference_lines.append(REFERENCE_HEADER.format(share=REFERENCE_SHARE))
+            median = r["steps_to_reference"]
+            reached = "never" if math.isinf(median) else f"{median:,.0f}"
+            reference_lines.append(
+                f"| {algo} | {r['seeds']} | {r['reference_ratio']:.3f} "
+                f"| {r['at_reference']}/{r['seeds']} "
+                f"| {reached} ({r['reached_reference']}/{r['seeds']}) | {r['qmdp_ratio']:.3f} |"
+            )
+    text = "\n".join(lines)
+    if reference_lines:
+        text += "\n\n" + "\n".join(reference_lines)
+    return text

@@ -173,6 +173,18 @@ def optimal_value(env: Any) -> float | None:
     return float(optimal_q(model)[model.start_state].max())
 
 
+def reference_policies(env: Any) -> dict[str, Any]:
+    """Planners that act on what the learners see, as their reference: on a belief-wrapped
+    world Q*-MLS (the paper's rule with the true Q*) and QMDP (`topo_nav_env.planners`); none
+    elsewhere (there V* is the reference)."""
+    from topo_nav_env.planners import QMDP, QStarMLS
+    from topo_nav_env.wrappers import BeliefStateWrapper
+
+    if not isinstance(env, BeliefStateWrapper):
+        return {}
+    return {"q_mls": QStarMLS(env), "qmdp": QMDP(env)}
+
+
 # ---------------------------------------------------------------------- algorithms
 @dataclass(frozen=True)
 class AlgoEntry:

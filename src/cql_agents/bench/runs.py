@@ -15,6 +15,13 @@ Steps to coordination: every ``eval_interval`` steps the greedy (`predict`) poli
 `Evaluation.coordinated(V*)` holds (success >= 99%, discounted return >= 98% of V*), for the
 tabular learners and the SB3 baselines alike (SB3 through a training callback).
 
+Under sensor noise (the belief worlds) no policy reaches V*: the reference is then the planners
+of `registry.reference_policies` (Q*-MLS, QMDP), evaluated on the same episodes as the learner
+(`evaluate` reseeds episode ``i`` with ``seed + i``). Every evaluation row carries
+``eval_reference_ratio`` (return / Q*-MLS's), the summary the planners' results and
+``steps_to_reference``: the first evaluation at which the return is >= `REFERENCE_SHARE` of
+Q*-MLS's.
+
 Run options (``--set key=value`` or `RunSpec.options`): ``backend`` (python|numba, tabular
 learners), ``log_interval`` (default steps/100), ``eval_interval`` (default about steps/20, a
 multiple of the log interval), ``eval_episodes`` (20), ``final_episodes`` (100); env options
@@ -24,6 +31,7 @@ multiple of the log interval), ``eval_episodes`` (20), ``final_episodes`` (100);
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import json
 import math
@@ -53,10 +61,13 @@ METRIC_COLUMNS = (
     "eval_collision_rate",
     "eval_discounted_return",
     "eval_return_ratio",
+    "eval_return_se",
+    "eval_reference_ratio",
 )
 TIME_COLUMNS = ("wall_time", "steps_per_second")
 TIME_FIELDS = ("wall_time", "train_time", "eval_time", "steps_per_second", "finished_at")
 EVAL_SEED, FINAL_SEED = 10_000, 20_000
+REFERENCE_SHARE = 0.95  # of Q*-MLS's return: the belief worlds' target
 SUMMARY, METRICS = "summary.json", "metrics.csv"
 
 
@@ -193,12 +204,26 @@ def machine() -> dict:
     }
 
 
-def _eval_row(evaluation: Evaluation, v_star: float | None) -> dict:
+def _eval_row(evaluation: Evaluation, v_star: float | None, reference: float | None) -> dict:
+    value = evaluation.mean_discounted_return
     return {
         "eval_success_rate": evaluation.success_rate,
         "eval_collision_rate": evaluation.collision_rate,
-        "eval_discounted_return": evaluation.mean_discounted_return,
-        "eval_return_ratio": evaluation.mean_discounted_return / v_star if v_star else math.nan,
+        "eval_discounted_return": value,
+        "eval_return_ratio": value / v_star if v_star else math.nan,
+        "eval_return_se": evaluation.return_standard_error,
+        "eval_reference_ratio": value / reference if reference else math.nan,
+    }
+
+
+@functools.lru_cache(maxsize=16)
+def _reference_results(env: str, env_options: tuple, episodes: int, seed: int) -> dict:
+    """The reference planners' evaluations of world `env` (cached: every run of a sweep
+    evaluates on the same episodes)."""
+    world = registry.make_env_fn(env, dict(env_options))()
+    return {
+        name: asdict(evaluate(policy, world, episodes=episodes, seed=seed))
+        for name, policy in registry.reference_policies(world).items()
     }
 
 
@@ -241,8 +266,20 @@ def train_run(spec: RunSpec, run_dir: str | Path, progress_bar: bool = False) ->
     if summary_path.exists():
         summary_path.unlink()  # unfinished until the new summary is written
 
+    frozen_options = tuple(sorted(env_options.items()))
+    references = {
+        "eval": _reference_results(spec.env, frozen_options, settings["eval_episodes"], EVAL_SEED),
+        "final": _reference_results(
+            spec.env, frozen_options, settings["final_episodes"], FINAL_SEED
+        ),
+    }
+    reference = {
+        key: results["q_mls"]["mean_discounted_return"] if results else None
+        for key, results in references.items()
+    }
     evaluations: dict[int, dict] = {}
     first_coordinated: list[int] = []
+    first_at_reference: list[int] = []
     eval_time = 0.0
     start = time.perf_counter()
 
@@ -252,9 +289,11 @@ def train_run(spec: RunSpec, run_dir: str | Path, progress_bar: bool = False) ->
         tick = time.perf_counter()
         result = evaluate(policy, eval_env, episodes=settings["eval_episodes"], seed=EVAL_SEED)
         eval_time += time.perf_counter() - tick
-        evaluations[step] = _eval_row(result, v_star)
+        evaluations[step] = row = _eval_row(result, v_star, reference["eval"])
         if not first_coordinated and result.coordinated(v_star):
             first_coordinated.append(step)
+        if not first_at_reference and row["eval_reference_ratio"] >= REFERENCE_SHARE:
+            first_at_reference.append(step)
 
     if family == "tabular":
         cls = registry.tabular_class(spec.algo)
@@ -324,10 +363,13 @@ def train_run(spec: RunSpec, run_dir: str | Path, progress_bar: bool = False) ->
     if steps_to_coordination is None and coordinated:
         steps_to_coordination = spec.steps  # the final evaluation is the first to pass
     if family == "sb3":
-        rows[-1].update(_eval_row(final, v_star))
+        rows[-1].update(_eval_row(final, v_star, reference["eval"]))
     write_metrics(run_dir / METRICS, rows)
     final_dict = asdict(final)
     final_dict["return_ratio"] = final.mean_discounted_return / v_star if v_star else None
+    final_dict["reference_ratio"] = (
+        final.mean_discounted_return / reference["final"] if reference["final"] else None
+    )
     summary = {
         "run_id": spec.run_id,
         "spec": spec.to_dict(),
@@ -345,6 +387,8 @@ def train_run(spec: RunSpec, run_dir: str | Path, progress_bar: bool = False) ->
         "coordinated": coordinated,
         "steps_to_coordination": steps_to_coordination,
         "coordination_checked": "periodic",
+        "references": references if reference["final"] else None,
+        "steps_to_reference": first_at_reference[0] if first_at_reference else None,
         "model": model_file,
         "train_time": train_time,
         "eval_time": eval_time,
