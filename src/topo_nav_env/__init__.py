@@ -8,6 +8,8 @@ Importing the package registers the worlds with PettingZoo::
 Each world module (`grid_v0`, `maze_v0`, `topo_v0`) has `env()` (AEC), `parallel_env()` and
 `raw_env`; `env.unwrapped.model` is the exact team Markov game (`topo_nav_env.model`), solved by
 `topo_nav_env.solve` and stepped in batches by `topo_nav_env.vector.VectorTeamEnv`.
+`topo_nav_env.planners` has the reference policies under sensor noise (Q*-MLS, QMDP on the
+belief) and their Monte-Carlo evaluation on common random numbers.
 """
 
 from pettingzoo import register
@@ -16,6 +18,7 @@ from topo_nav_env import grid_v0, maze_v0, solve, topo_v0, vector
 from topo_nav_env.core import TeamNavEnv, World
 from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.model import TabularModel, build_team_model
+from topo_nav_env.planners import QMDP, MonteCarloEvaluation, QStarMLS, evaluate_monte_carlo
 
 WORLDS = {"grid-v0": grid_v0, "maze-v0": maze_v0, "topo-v0": topo_v0}
 for _name, _module in WORLDS.items():
@@ -23,14 +26,19 @@ for _name, _module in WORLDS.items():
     register("aec", f"topo_nav/{_name}", entry_point=_module.env)
 
 __all__ = [
+    "QMDP",
     "WORLDS",
+    "MonteCarloEvaluation",
+    "QStarMLS",
     "TabularModel",
     "TeamNavEnv",
     "TopologicalMap",
     "World",
     "build_team_model",
+    "evaluate_monte_carlo",
     "grid_v0",
     "maze_v0",
+    "planners",
     "solve",
     "topo_v0",
     "vector",
