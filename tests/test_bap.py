@@ -216,3 +216,29 @@ def test_independent_argmax_miscoordinates_where_bap_does_not():
     hits = sum(row[a * 3 + b] == row.max() for a, b in picks)
     assert abs(hits / trials - 1 / 3) < 5 * math.sqrt((1 / 3) * (2 / 3) / trials)
     assert all(play_bap(DIAGONAL_3x3, seed, ROUNDS)[-1] in best for seed in range(20))
+
+
+def test_predict_without_a_convention_plays_one_joint_action():
+    """Seen on grid 2x2 (seed 3): the history's convention (joint action 2) has dropped out of
+    the epsilon-optimal set after a Q update. Best responses to that stale sample gave robot 0
+    its part of joint action 4 and robot 1 its part of joint action 1, together joint action 5,
+    a wall bump that `predict` (whose history does not move) repeated until truncation. Without
+    a convention in the sample, `predict` plays every robot's part of the row's best joint
+    action: one joint action, with no communication, because the robots' rows are equal."""
+    row = [16.98, 17.69, 17.67, 17.62, 17.70, 16.83, 16.84, 8.94, 17.32, 6.94, 6.89, 16.57,
+           17.67, 16.84, 16.83, 7.86]  # fmt: skip
+    history = [2] * 11 + [12]
+    views = player_views((4, 4))
+    stream = UniformStream(np.random.default_rng(0))
+
+    def joint(respond: bool) -> int:
+        parts = [
+            biased_play(
+                row, 0.02, history, 3, own, rest, stride, range(4), stream, "value", respond
+            )
+            for own, rest, stride in views
+        ]
+        return parts[0] * 4 + parts[1]
+
+    assert joint(respond=False) == int(np.argmax(row)) == 4
+    assert {joint(respond=True) for _ in range(20)} == {5}, "the learning rule best-responds"

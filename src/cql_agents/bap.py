@@ -8,6 +8,7 @@ component zeroed, so ``rest[a] + b * stride`` is "a with robot k playing b".
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 
@@ -67,9 +68,16 @@ def biased_play(
     allowed: Sequence[int],
     uniform: Callable[[], float],
     tie_break: str = "value",
+    respond: bool = True,
 ) -> int:
     """One BAP decision of robot k in a state (see docs/algorithm.md, steps 1-5); the best
     response breaks ties by value first (`tie_break="value"`) or uniformly (`"uniform"`).
+
+    With ``respond=False`` (`predict`: the history does not move) a sample with no
+    epsilon-optimal joint action gets the robot's part of the row's best joint action
+    (`greedy_joint`) instead of a best response to that stale sample. If no entry of the history
+    is epsilon-optimal, every robot's sample has none, so all robots with equal tables take this
+    branch and play parts of one joint action.
 
     The K-sample is `sample_without_replacement` inlined (the same draws in the same order).
     """
@@ -95,5 +103,17 @@ def biased_play(
         else:
             if own[recent] in allowed:
                 return own[recent]
+    if recent < 0 and not respond:
+        return greedy_joint(row, own, allowed)
     by_value = own if tie_break == "value" else None
     return best_response(row, threshold, sample, rest, stride, allowed, uniform, by_value)
+
+
+def greedy_joint(row: Sequence[float], own: Sequence[int], allowed: Sequence[int]) -> int:
+    """Own part of the row's best joint action among those whose own part is allowed (ties: the
+    lowest joint index, so robots with equal rows pick parts of one joint action)."""
+    best, top = -1, -math.inf
+    for a, (q, b) in enumerate(zip(row, own, strict=True)):
+        if q > top and b in allowed:
+            best, top = a, q
+    return own[best]

@@ -230,6 +230,7 @@ class CoordinatedQLearner(TabularLearner):
             allowed,
             self.stream,
             self.tie_break,
+            respond=explore,
         )
 
     def _exploit(self, s: int, allowed, explore: bool) -> int:
