@@ -178,7 +178,8 @@ def _step_tables(model: TabularModel) -> _StepTables:
     return tables
 
 
-def _check_positive_int(name: str, value: Any) -> int:
+def check_positive_int(name: str, value: Any) -> int:
+    """`value` as an int when it is an integer >= 1, else a ValueError naming `name`."""
     if type(value) not in _INT_TYPES or value < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
     return int(value)
@@ -219,7 +220,7 @@ class TeamNavEnv(ParallelEnv):
                 f"render_mode must be one of {self.metadata['render_modes']} or None, "
                 f"got {render_mode!r}"
             )
-        self.max_cycles = _check_positive_int("max_cycles", max_cycles)
+        self.max_cycles = check_positive_int("max_cycles", max_cycles)
         self.render_mode = render_mode
         self.world = self._build_world()
         validate_world(self.world)

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from topo_nav_env.core import TeamNavEnv, World, _check_positive_int
+from topo_nav_env.core import TeamNavEnv, World, check_positive_int
 from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.motion import compass
 
@@ -38,7 +38,7 @@ class raw_env(TeamNavEnv):
     metadata = {**TeamNavEnv.metadata, "name": "grid_v0"}
 
     def __init__(self, size: int = 3, success_prob: float = 0.9, **kwargs) -> None:
-        self.size = _check_positive_int("size", size)
+        self.size = check_positive_int("size", size)
         if self.size < 2:
             raise ValueError(
                 f"size must be at least 2 (the robots need distinct corners), got {size}"
