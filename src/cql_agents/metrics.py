@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,10 +48,20 @@ class Logger:
         self.records.append(row)
 
     def to_csv(self, path: str | Path) -> None:
-        with open(path, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(COLUMNS), extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(self.records)
+        write_csv(path, self.records)
+
+
+def write_csv(
+    path: str | Path, rows: Iterable[dict], columns: Sequence[str] = COLUMNS, missing: Any = ""
+) -> None:
+    """`rows` as CSV under a header of `columns`: other keys are left out, absent ones written
+    as `missing`."""
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(
+            handle, fieldnames=list(columns), restval=missing, extrasaction="ignore"
+        )
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 @dataclass
