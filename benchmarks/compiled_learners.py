@@ -28,8 +28,8 @@ import tempfile
 import time
 
 from cql_agents import CQL, CentralQ, IndependentQ
-from cql_agents.cli import parse_assignment
 from cql_agents.metrics import optimal_action_mask
+from topo_nav.cli import parse_assignment
 from topo_nav_env import maze_v0
 
 ALGORITHMS = {"CQL": CQL, "IndependentQ": IndependentQ, "CentralQ": CentralQ}

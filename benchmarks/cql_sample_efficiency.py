@@ -23,8 +23,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 from cql_agents import ALGORITHMS, evaluate
-from cql_agents.bench import registry
-from cql_agents.cli import parse_assignment
+from topo_nav import registry
+from topo_nav.cli import parse_assignment
 from topo_nav_env.solve import value_iteration
 
 TARGETS = {"grid-2x2": 10_000, "grid-3x3": 50_000, "maze": 5_000_000}

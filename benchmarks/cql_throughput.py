@@ -19,7 +19,7 @@ import statistics
 import time
 
 from cql_agents import ALGORITHMS
-from cql_agents.bench import registry
+from topo_nav import registry
 
 TARGET_RATE = 20_000
 TARGET_RATIO = 2.0

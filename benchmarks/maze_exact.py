@@ -30,7 +30,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from cql_agents import ALGORITHMS, evaluate
-from cql_agents.cli import parse_assignment
+from topo_nav.cli import parse_assignment
 from topo_nav_env import maze_v0, solve
 
 TARGET_STEPS, TARGET_RATIO, REQUIRED_FRACTION = 5_000_000, 1.5, 0.95

@@ -1,7 +1,7 @@
 """Wall time of a small `bench compare` sweep against workers: 1 vs 2 local processes, and Ray.
 
 The sweep is `bench compare`'s (every tabular algorithm on the chosen grid worlds, several
-seeds) with a shorter step budget, run with `cql_agents.bench.execute` into a fresh directory
+seeds) with a shorter step budget, run with `topo_nav.sweep.execute` into a fresh directory
 per configuration:
 
 - ``local, 1 worker``: every run in this process, one after the other (the baseline);
@@ -26,8 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from cql_agents.bench import ALGOS, RunSpec, execute
-from cql_agents.bench.runs import TIME_FIELDS
+from topo_nav.registry import ALGOS
+from topo_nav.runs import TIME_FIELDS, RunSpec
+from topo_nav.sweep import execute
 
 
 def sweep(envs: list[str], seeds: int, steps: int) -> list[RunSpec]:

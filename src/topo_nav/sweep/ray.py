@@ -1,7 +1,7 @@
 """The Ray backend of the sweeps: the same runs through Ray Tune, one CPU per run.
 
 ```python
-from cql_agents.bench.ray_backend import execute_ray
+from topo_nav.sweep.ray import execute_ray
 summaries = execute_ray(specs, "runs/", run_fn=run_one)              # local Ray
 summaries = execute_ray(specs, "runs/", run_fn=run_one, address="auto")  # a running cluster
 ```
@@ -50,13 +50,13 @@ def _summary_path(spec: Any, out_dir: Path) -> Path:
 
 
 def _finished(spec: Any, out_dir: Path) -> bool:
-    from cql_agents.bench.runs import is_finished
+    from topo_nav.runs import is_finished
 
     return bool(is_finished(spec, out_dir))
 
 
 def _default_run_fn() -> Callable:
-    from cql_agents.bench.runs import run_one
+    from topo_nav.runs import run_one
 
     return run_one
 
@@ -91,7 +91,7 @@ def execute_ray(
     Args:
         specs: `RunSpec`-like objects (picklable, with a ``run_id``).
         out_dir: where each run writes ``<run_id>/metrics.csv`` and ``<run_id>/summary.json``.
-        run_fn: ``run_fn(spec, out_dir) -> summary dict``; default `cql_agents.bench.runs.run_one`.
+        run_fn: ``run_fn(spec, out_dir) -> summary dict``; default `topo_nav.runs.run_one`.
             Ray pickles it by reference: it must live in a module the workers can import, or in
             ``__main__`` (else ``ray.cloudpickle.register_pickle_by_value(its_module)``).
         address: a Ray cluster address; default ``$RAY_ADDRESS``, else a local Ray.
@@ -99,7 +99,7 @@ def execute_ray(
 
     A Ray session already initialised by the caller is reused (and left running); one this call
     starts is shut down at the end. The other runs go on when one fails; then it raises
-    `cql_agents.bench.backends.SweepError` naming the first failure.
+    `topo_nav.sweep.SweepError` naming the first failure.
     """
     ray, tune = _import_ray()
     out_dir = Path(out_dir).resolve()  # trials run with another working directory
@@ -165,7 +165,7 @@ def _run_tune(tune, pending: list, out_dir: Path, run_fn: Callable) -> None:
     finally:
         shutil.rmtree(storage, ignore_errors=True)
     if failed:
-        from cql_agents.bench.backends import SweepError
+        from topo_nav.sweep import SweepError
 
         run_id, error = failed[0]
         lines = [line for line in str(error).strip().splitlines() if line.strip()]

@@ -22,10 +22,9 @@ ray = pytest.importorskip(
     reason='Ray is not installed; pip install "topo-nav[ray]" to test the Ray backend and RLlib',
 )
 
-from cql_agents.bench import RunSpec, execute, is_finished  # noqa: E402
-from cql_agents.bench.backends import SweepError  # noqa: E402
-from cql_agents.bench.ray_backend import INSTALL_HINT, execute_ray  # noqa: E402
-from cql_agents.bench.runs import TIME_COLUMNS, TIME_FIELDS  # noqa: E402
+from topo_nav.runs import TIME_COLUMNS, TIME_FIELDS, RunSpec, is_finished  # noqa: E402
+from topo_nav.sweep import SweepError, execute  # noqa: E402
+from topo_nav.sweep.ray import INSTALL_HINT, execute_ray  # noqa: E402
 
 # RLlib re-registers its gymnasium env id on every build
 pytestmark = pytest.mark.filterwarnings("ignore:.*Overriding environment:UserWarning")
@@ -34,7 +33,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*Overriding environment:UserWar
 # so the run functions defined here travel by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = {"eval_episodes": 5, "final_episodes": 10}
 
 
@@ -137,7 +136,7 @@ def test_execute_ray_skips_finished_runs(tmp_path):
 def _fail_on_seed_1(spec, out_dir):
     if spec.seed == 1:
         raise ValueError("seed 1 is cursed")
-    from cql_agents.bench.runs import run_one
+    from topo_nav.runs import run_one
 
     return run_one(spec, out_dir)
 
@@ -154,11 +153,12 @@ def test_a_failed_run_names_itself_and_the_others_finish(tmp_path):
 def test_core_never_imports_ray_and_the_hint_names_the_extra(tmp_path):
     code = (
         "import sys\n"
-        "import topo_nav_env, cql_agents, cql_agents.bench, cql_agents.cli\n"
-        "import cql_agents.bench.ray_backend\n"
+        "import topo_nav_env, cql_agents, topo_nav.sweep, topo_nav.cli\n"
+        "import topo_nav.sweep.ray\n"
         "assert not [m for m in sys.modules if m == 'ray' or m.startswith('ray.')], 'ray imported'\n"
         "sys.modules['ray'] = None  # as if Ray were not installed\n"
-        "from cql_agents.bench import RunSpec, execute\n"
+        "from topo_nav.runs import RunSpec\n"
+        "from topo_nav.sweep import execute\n"
         "try:\n"
         "    execute([RunSpec('grid-2x2', 'cql', 0, 10)], sys.argv[1], backend='ray')\n"
         "except ImportError as error:\n"

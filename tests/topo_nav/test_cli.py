@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from cql_agents.bench.runs import TIME_COLUMNS, TIME_FIELDS
-from cql_agents.cli import main
+from topo_nav.cli import main
+from topo_nav.runs import TIME_COLUMNS, TIME_FIELDS
 
 TINY = ["--eval-episodes", "5", "--final-episodes", "10"]
 REQUIRED_COLUMNS = {
@@ -212,7 +212,7 @@ def test_errors_without_traceback_via_subprocess(tmp_path):
 
 
 def test_run_spec_ids_and_settings():
-    from cql_agents.bench.runs import RunSpec, run_settings
+    from topo_nav.runs import RunSpec, run_settings
 
     a = RunSpec("grid-3x3", "cql", 1, 5000, {"omega": 0.7, "eval_interval": 500})
     b = RunSpec("grid-3x3", "cql", 1, 5000, (("eval_interval", 500), ("omega", 0.7)))
@@ -230,8 +230,8 @@ def test_run_spec_ids_and_settings():
 def test_ray_backend_dispatch(tmp_path, monkeypatch):
     import types
 
-    from cql_agents.bench import backends
-    from cql_agents.bench.runs import RunSpec
+    from topo_nav import sweep as backends
+    from topo_nav.runs import RunSpec
 
     calls = []
 
@@ -239,9 +239,9 @@ def test_ray_backend_dispatch(tmp_path, monkeypatch):
         calls.append((len(specs), address))
         return [run_fn(spec, out_dir) for spec in specs]
 
-    fake = types.ModuleType("cql_agents.bench.ray_backend")
+    fake = types.ModuleType("topo_nav.sweep.ray")
     fake.execute_ray = execute_ray
-    monkeypatch.setitem(sys.modules, "cql_agents.bench.ray_backend", fake)
+    monkeypatch.setitem(sys.modules, "topo_nav.sweep.ray", fake)
     specs = [
         RunSpec("grid-2x2", "cql", s, 200, {"eval_episodes": 2, "final_episodes": 2})
         for s in (0, 1)

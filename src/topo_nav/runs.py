@@ -44,8 +44,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from cql_agents.bench import registry
 from cql_agents.metrics import Evaluation, evaluate
+from topo_nav import registry
 
 METRIC_COLUMNS = (
     "step",

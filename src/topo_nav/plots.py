@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cql_agents.bench.experiments import PAPER_FIGURES, curves, group_runs, mean_band
-from cql_agents.bench.runs import METRICS, read_metrics, read_summary
+from topo_nav.experiments import PAPER_FIGURES, curves, group_runs, mean_band
+from topo_nav.runs import METRICS, read_metrics, read_summary
 
 PANELS = (
     ("cumulative_reward", "cumulative reward"),

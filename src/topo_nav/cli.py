@@ -1,4 +1,4 @@
-"""``topo-nav``: the command line over `cql_agents.bench` (parsing and printing only).
+"""``topo-nav``: the command line over `topo_nav` (parsing and printing only).
 
     topo-nav envs
     topo-nav train --env grid-3x3 --algo cql --steps 100000 --seed 0 --out runs/x
@@ -101,7 +101,7 @@ def _options(args: argparse.Namespace) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cql_agents.bench.registry import ALGOS, ENVS
+    from topo_nav.registry import ALGOS, ENVS
 
     parser = _Parser(prog=PROG, description="Coordinated multi-robot learning on topological maps.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ---------------------------------------------------------------------- commands
 def cmd_envs(args: argparse.Namespace) -> None:
-    from cql_agents.bench import registry
+    from topo_nav import registry
 
     print(f"{'env':<12} {'joint states':>12} {'joint actions':>13}  description")
     for name, entry in registry.ENVS.items():
@@ -221,9 +221,9 @@ def _describe(summary: dict) -> list[str]:
 
 
 def cmd_train(args: argparse.Namespace) -> None:
-    from cql_agents.bench import registry
-    from cql_agents.bench.backends import check_writable
-    from cql_agents.bench.runs import RunSpec, train_run
+    from topo_nav import registry
+    from topo_nav.runs import RunSpec, train_run
+    from topo_nav.sweep import check_writable
 
     options = _options(args)
     if args.backend != "python":
@@ -239,9 +239,9 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
-    from cql_agents.bench import registry
-    from cql_agents.bench.runs import load_run
     from cql_agents.metrics import evaluate
+    from topo_nav import registry
+    from topo_nav.runs import load_run
 
     summary, policy, env_fn = load_run(args.run)
     env = env_fn()
@@ -282,8 +282,8 @@ class _OptimalPolicy:
 
 
 def cmd_render(args: argparse.Namespace) -> None:
-    from cql_agents.bench import registry
-    from cql_agents.bench.runs import load_run
+    from topo_nav import registry
+    from topo_nav.runs import load_run
 
     mode = "rgb_array" if args.gif or args.png else "ansi"
     if args.run:
@@ -314,7 +314,7 @@ def cmd_render(args: argparse.Namespace) -> None:
             print(f"step {k}\n{frame}")
         print(summary_line)
         return
-    from cql_agents import plots
+    from topo_nav import plots
 
     path = plots.frames_gif(frames, args.gif) if args.gif else plots.frames_png(frames, args.png)
     print(summary_line)
@@ -335,7 +335,7 @@ def _progress(summary: dict, done: int, total: int, skipped: bool) -> None:
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
-    from cql_agents.bench.experiments import run_experiment
+    from topo_nav.experiments import run_experiment
 
     algos = None
     if args.algo:
@@ -367,7 +367,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
 
 
 def cmd_plot(args: argparse.Namespace) -> None:
-    from cql_agents import plots
+    from topo_nav import plots
 
     for path in plots.plot(args.out, args.to, args.prefix):
         print(f"wrote {path}")
@@ -395,8 +395,8 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exit_:
         return exit_.code if isinstance(exit_.code, int) else 2
-    from cql_agents.bench.backends import SweepError
-    from cql_agents.bench.registry import UnknownName
+    from topo_nav.registry import UnknownName
+    from topo_nav.sweep import SweepError
 
     try:
         COMMANDS[args.command](args)

@@ -6,7 +6,7 @@
   (`compare_table`) of steps to coordination, final success and collision rates, discounted
   return / V*, wall time and steps/s.
 
-Both write their runs into ``out`` (resumable, see `cql_agents.bench.backends`), then
+Both write their runs into ``out`` (resumable, see `topo_nav.sweep`), then
 ``paper.md`` / ``compare.md`` (tables over every finished run in ``out``) and PNGs (`plots`).
 """
 
@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cql_agents.bench import registry
-from cql_agents.bench.backends import execute
-from cql_agents.bench.runs import REFERENCE_SHARE, RunSpec, read_metrics, read_summary
+from topo_nav import registry
+from topo_nav.runs import REFERENCE_SHARE, RunSpec, read_metrics, read_summary
+from topo_nav.sweep import execute
 
 # default step budgets per run (override with --steps)
 PAPER = {"grid-2x2": 20_000, "grid-3x3": 100_000, "maze-belief": 5_000_000}
@@ -132,7 +132,7 @@ def run_experiment(
     (out / f"{experiment}.md").write_text(text + "\n")
     figures = []
     if plot:
-        from cql_agents import plots
+        from topo_nav import plots
 
         figures = plots.plot(out)
     return {"summaries": summaries, "tables": tables, "figures": figures, "specs": specs}

@@ -7,7 +7,7 @@ on the backend or the worker count.
 
 - ``"local"``: a `concurrent.futures.ProcessPoolExecutor` of ``workers`` processes (default
   ``os.cpu_count()``, never more than the runs left); ``workers=1`` runs in this process.
-- ``"ray"``: `cql_agents.bench.ray_backend.execute_ray` (a Ray cluster; ``address=`` option).
+- ``"ray"``: `topo_nav.sweep.ray.execute_ray` (a Ray cluster; ``address=`` option).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from cql_agents.bench.runs import RunSpec, is_finished, read_summary, run_dir_of, run_one
+from topo_nav.runs import RunSpec, is_finished, read_summary, run_dir_of, run_one
 
 BACKENDS = ("local", "ray")
 Progress = Callable[[dict, int, int, bool], None]  # (summary, done, total, skipped)
@@ -74,7 +74,7 @@ def execute(
         else:
             todo.append(spec)
     if todo and backend == "ray":
-        from cql_agents.bench.ray_backend import execute_ray
+        from topo_nav.sweep.ray import execute_ray
 
         address = backend_options.pop("address", None)
         if backend_options:
