@@ -27,7 +27,8 @@ import time
 from pathlib import Path
 
 from topo_nav.registry import ALGOS
-from topo_nav.runs import TIME_FIELDS, RunSpec
+from topo_nav.spec import RunSpec
+from topo_nav.summary import TIME_FIELDS
 from topo_nav.sweep import execute
 
 

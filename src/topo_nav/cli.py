@@ -200,19 +200,19 @@ def cmd_envs(args: argparse.Namespace) -> None:
 
 
 def _describe(summary: dict) -> list[str]:
-    final = summary["final_evaluation"]
-    v_star = summary.get("optimal_value")
+    final = summary.final_evaluation
+    v_star = summary.optimal_value
     ratio = f" / V* {v_star:.3f} ({final['return_ratio']:.3f})" if v_star else ""
-    steps = summary["steps_to_coordination"]
+    steps = summary.steps_to_coordination
     if steps is None:
         coordination = "not coordinated within the budget"
-    elif summary.get("coordination_checked") == "final":
+    elif summary.coordination_checked == "final":
         coordination = f"coordinated by step {steps:,} (checked at the end only)"
     else:
         coordination = f"coordinated at step {steps:,}"
     return [
-        f"{summary['algo']} on {summary['env']}, seed {summary['seed']}: {summary['steps']:,} steps "
-        f"in {summary['train_time']:.1f} s ({summary['steps_per_second']:,.0f} steps/s)",
+        f"{summary.algo} on {summary.env}, seed {summary.seed}: {summary.steps:,} steps "
+        f"in {summary.train_time:.1f} s ({summary.steps_per_second:,.0f} steps/s)",
         f"final evaluation ({final['episodes']} episodes): success {final['success_rate']:.1%}, "
         f"collisions {final['collision_rate']:.1%}, discounted return "
         f"{final['mean_discounted_return']:.3f}{ratio}",
@@ -222,8 +222,9 @@ def _describe(summary: dict) -> list[str]:
 
 def cmd_train(args: argparse.Namespace) -> None:
     from topo_nav import registry
-    from topo_nav.runs import RunSpec, train_run
-    from topo_nav.sweep import check_writable
+    from topo_nav.run_files import check_writable
+    from topo_nav.runs import train_run
+    from topo_nav.spec import RunSpec
 
     options = _options(args)
     if args.backend != "python":
@@ -235,7 +236,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     summary = train_run(spec, out, progress_bar=tabular and not args.no_progress)
     for line in _describe(summary):
         print(line)
-    print(f"wrote {out}/metrics.csv, summary.json, {summary['model']}")
+    print(f"wrote {out}/metrics.csv, summary.json, {summary.model}")
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
@@ -250,9 +251,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
     ratio = (
         f" = {result.mean_discounted_return / v_star:.3f} V* (V* = {v_star:.3f})" if v_star else ""
     )
-    print(
-        f"{summary['algo']} on {summary['env']}, seed {summary['seed']}, {summary['steps']:,} steps"
-    )
+    print(f"{summary.algo} on {summary.env}, seed {summary.seed}, {summary.steps:,} steps")
     print(
         f"{result.episodes} episodes: success {result.success_rate:.1%}, collisions "
         f"{result.collision_rate:.1%}, mean length {result.mean_length:.1f}, discounted return "
@@ -288,9 +287,9 @@ def cmd_render(args: argparse.Namespace) -> None:
     mode = "rgb_array" if args.gif or args.png else "ansi"
     if args.run:
         summary, policy, env_fn = load_run(args.run, render_mode=mode)
-        if args.env and args.env != summary["env"]:
-            raise CLIError(f"--env {args.env} differs from the run's env {summary['env']}")
-        name, label = summary["env"], f"{summary['algo']} (seed {summary['seed']})"
+        if args.env and args.env != summary.env:
+            raise CLIError(f"--env {args.env} differs from the run's env {summary.env}")
+        name, label = summary.env, f"{summary.algo} (seed {summary.seed})"
         env = env_fn()
     else:
         if not args.env:
@@ -325,13 +324,13 @@ def _progress(summary: dict, done: int, total: int, skipped: bool) -> None:
     if skipped:
         state = "finished earlier, skipped"
     else:
-        steps = summary["steps_to_coordination"]
+        steps = summary.steps_to_coordination
         coordination = "never coordinated" if steps is None else f"coordinated at {steps:,}"
         state = (
-            f"{coordination}, success {summary['final_evaluation']['success_rate']:.0%}, "
-            f"{summary['wall_time']:.1f} s"
+            f"{coordination}, success {summary.final_evaluation['success_rate']:.0%}, "
+            f"{summary.wall_time:.1f} s"
         )
-    print(f"[{done}/{total}] {summary['run_id']}: {state}", file=sys.stderr, flush=True)
+    print(f"[{done}/{total}] {summary.run_id}: {state}", file=sys.stderr, flush=True)
 
 
 def cmd_bench(args: argparse.Namespace) -> None:

@@ -21,7 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from topo_nav import registry
-from topo_nav.runs import REFERENCE_SHARE, RunSpec, read_metrics, read_summary
+from topo_nav.evaluation import REFERENCE_SHARE
+from topo_nav.run_files import read_metrics, read_summary
+from topo_nav.spec import RunSpec
 from topo_nav.sweep import execute
 
 # default step budgets per run (override with --steps)
@@ -146,7 +148,7 @@ def find_runs(out: str | Path) -> list[tuple[Path, dict]]:
     for child in sorted(out.iterdir()) if out.is_dir() else []:
         if child.is_dir():
             summary = read_summary(child)
-            if summary and "spec" in summary:
+            if summary is not None:
                 found.append((child, summary))
     return found
 
@@ -155,7 +157,7 @@ def group_runs(out: str | Path) -> dict[str, dict[tuple[str, int], list[tuple[Pa
     """``{env: {(algo, steps): [(run dir, summary), ...]}}`` in registry order."""
     groups: dict[str, dict] = defaultdict(lambda: defaultdict(list))
     for run_dir, summary in find_runs(out):
-        groups[summary["env"]][(summary["algo"], summary["steps"])].append((run_dir, summary))
+        groups[summary.env][(summary.algo, summary.steps)].append((run_dir, summary))
     algo_order = list(registry.ALGOS)
     env_order = list(registry.ENVS)
     ordered = {}
@@ -210,10 +212,10 @@ def _fmt_steps(value: float, checked_final: bool) -> str:
 def coordination_cell(summaries: Sequence[dict]) -> str:
     """Median and worst seed of steps to coordination, or "never within budget"."""
     values = [
-        math.inf if s["steps_to_coordination"] is None else float(s["steps_to_coordination"])
+        math.inf if s.steps_to_coordination is None else float(s.steps_to_coordination)
         for s in summaries
     ]
-    final = any(s.get("coordination_checked") == "final" for s in summaries)
+    final = any(s.coordination_checked == "final" for s in summaries)
     median, worst = float(np.median(values)), max(values)
     never = sum(math.isinf(v) for v in values)
     if never == len(values):
@@ -237,7 +239,7 @@ def stays_coordinated(rows: Sequence[dict], success: float = STEADY_SUCCESS) -> 
 
 def table_row(algo: str, steps: int, runs: Sequence[tuple[Path, dict]]) -> dict:
     summaries = [s for _, s in runs]
-    final = [s["final_evaluation"] for s in summaries]
+    final = [s.final_evaluation for s in summaries]
     ratios = [f["return_ratio"] for f in final if f.get("return_ratio") is not None]
     metrics = [read_metrics(Path(d) / "metrics.csv") for d, _ in runs]
     ends = [t[-1]["coordination_probability"] for t in metrics if t]
@@ -253,17 +255,17 @@ def table_row(algo: str, steps: int, runs: Sequence[tuple[Path, dict]]) -> dict:
         "final_coordination_probability": float(np.nanmean(ends)) if ends else math.nan,
         "stays_coordinated": sum(v is True for v in steady),
         "coordinated_seeds": sum(v is not None for v in steady),
-        "wall_time": float(np.mean([s["wall_time"] for s in summaries])),
-        "steps_per_second": float(np.mean([s["steps_per_second"] for s in summaries])),
+        "wall_time": float(np.mean([s.wall_time for s in summaries])),
+        "steps_per_second": float(np.mean([s.steps_per_second for s in summaries])),
     }
-    if all(s.get("references") for s in summaries):
+    if all(s.references for s in summaries):
         shares = [f["reference_ratio"] for f in final]
-        reached = [s["steps_to_reference"] or math.inf for s in summaries]
+        reached = [s.steps_to_reference or math.inf for s in summaries]
         row["reference_ratio"] = float(np.mean(shares))
         row["at_reference"] = sum(r >= REFERENCE_SHARE for r in shares)
         row["steps_to_reference"] = float(np.median(reached))  # inf: most seeds never
         row["reached_reference"] = sum(not math.isinf(r) for r in reached)
-        refs = summaries[0]["references"]["final"]
+        refs = summaries[0].references["final"]
         row["qmdp_ratio"] = (
             refs["qmdp"]["mean_discounted_return"] / refs["q_mls"]["mean_discounted_return"]
         )

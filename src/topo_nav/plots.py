@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from topo_nav.experiments import PAPER_FIGURES, curves, group_runs, mean_band
-from topo_nav.runs import METRICS, read_metrics, read_summary
+from topo_nav.run_files import METRICS, read_metrics, read_summary
 
 PANELS = (
     ("cumulative_reward", "cumulative reward"),
@@ -76,7 +76,7 @@ def _title(world: str, algos: list[str]) -> str:
 def _plot_run(run_dir: Path, path: Path) -> Path:
     plt = _pyplot()
     rows = read_metrics(run_dir / METRICS)
-    summary = read_summary(run_dir) or {}
+    summary = read_summary(run_dir)
     fig, axes = plt.subplots(1, len(PANELS), figsize=(13, 3.6))
     steps = np.array([r["step"] for r in rows])
     for ax, (column, label) in zip(axes, PANELS, strict=True):
@@ -86,9 +86,7 @@ def _plot_run(run_dir: Path, path: Path) -> Path:
         _steps_axis(ax)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    name = (
-        f"{summary.get('algo', '?')} on {summary.get('env', '?')}, seed {summary.get('seed', '?')}"
-    )
+    name = f"{summary.algo} on {summary.env}, seed {summary.seed}" if summary else "? on ?, seed ?"
     fig.suptitle(name)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -99,9 +97,9 @@ def _plot_run(run_dir: Path, path: Path) -> Path:
 def _reference_lines(runs: dict) -> dict[str, float] | None:
     """Q*-MLS (1) and QMDP as shares of Q*-MLS's return, when the runs have references."""
     summaries = [s for members in runs.values() for _, s in members]
-    if not summaries or not all(s.get("references") for s in summaries):
+    if not summaries or not all(s.references for s in summaries):
         return None
-    refs = summaries[0]["references"]["eval"]
+    refs = summaries[0].references["eval"]
     q_mls = refs["q_mls"]["mean_discounted_return"]
     return {"Q*-MLS": 1.0, "QMDP": refs["qmdp"]["mean_discounted_return"] / q_mls}
 
@@ -165,7 +163,7 @@ def _plot_final(world: str, runs: dict, path: Path) -> Path:
     names, success, ratio = [], [], []
     for (algo, steps), members in runs.items():
         names.append(algo if len({a for a, _ in runs}) == len(runs) else f"{algo}\n{steps:,}")
-        finals = [s["final_evaluation"] for _, s in members]
+        finals = [s.final_evaluation for _, s in members]
         success.append(mean_band(np.array([[f["success_rate"]] for f in finals])))
         ratio.append(
             mean_band(

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from topo_nav.cli import main
-from topo_nav.runs import TIME_COLUMNS, TIME_FIELDS
+from topo_nav.run_files import TIME_COLUMNS
+from topo_nav.summary import TIME_FIELDS
 
 TINY = ["--eval-episodes", "5", "--final-episodes", "10"]
 REQUIRED_COLUMNS = {
@@ -212,7 +213,7 @@ def test_errors_without_traceback_via_subprocess(tmp_path):
 
 
 def test_run_spec_ids_and_settings():
-    from topo_nav.runs import RunSpec, run_settings
+    from topo_nav.spec import RunSpec, run_settings
 
     a = RunSpec("grid-3x3", "cql", 1, 5000, {"omega": 0.7, "eval_interval": 500})
     b = RunSpec("grid-3x3", "cql", 1, 5000, (("eval_interval", 500), ("omega", 0.7)))
@@ -231,7 +232,7 @@ def test_ray_backend_dispatch(tmp_path, monkeypatch):
     import types
 
     from topo_nav import sweep as backends
-    from topo_nav.runs import RunSpec
+    from topo_nav.spec import RunSpec
 
     calls = []
 
@@ -247,7 +248,7 @@ def test_ray_backend_dispatch(tmp_path, monkeypatch):
         for s in (0, 1)
     ]
     summaries = backends.execute(specs, tmp_path, backend="ray", address="auto")
-    assert calls == [(2, "auto")] and [s["run_id"] for s in summaries] == [s.run_id for s in specs]
+    assert calls == [(2, "auto")] and [s.run_id for s in summaries] == [s.run_id for s in specs]
     backends.execute(specs, tmp_path, backend="ray")  # all finished: nothing dispatched
     assert len(calls) == 1
 

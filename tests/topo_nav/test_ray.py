@@ -22,7 +22,10 @@ ray = pytest.importorskip(
     reason='Ray is not installed; pip install "topo-nav[ray]" to test the Ray backend and RLlib',
 )
 
-from topo_nav.runs import TIME_COLUMNS, TIME_FIELDS, RunSpec, is_finished  # noqa: E402
+from topo_nav.run_files import TIME_COLUMNS  # noqa: E402
+from topo_nav.runs import is_finished  # noqa: E402
+from topo_nav.spec import RunSpec  # noqa: E402
+from topo_nav.summary import TIME_FIELDS  # noqa: E402
 from topo_nav.sweep import SweepError, execute  # noqa: E402
 from topo_nav.sweep.ray import INSTALL_HINT, execute_ray  # noqa: E402
 
@@ -83,12 +86,12 @@ def test_ray_backend_matches_local(tmp_path):
     specs = tiny_sweep()
     local = execute(specs, tmp_path / "local", backend="local", workers=1)
     on_ray = execute(specs, tmp_path / "ray", backend="ray")
-    assert [s["run_id"] for s in on_ray] == [spec.run_id for spec in specs]
+    assert [s.run_id for s in on_ray] == [spec.run_id for spec in specs]
     # the same layout: one directory per run, the same files, nothing of Tune's
     assert _layout(tmp_path / "ray") == _layout(tmp_path / "local")
     assert sorted(_layout(tmp_path / "ray")) == sorted(spec.run_id for spec in specs)
     for spec, a, b in zip(specs, local, on_ray, strict=True):
-        assert json.loads(json.dumps(_without_time(a))) == _without_time(b)
+        assert json.loads(json.dumps(_without_time(a.to_dict()))) == _without_time(b.to_dict())
         dirs = [tmp_path / side / spec.run_id for side in ("local", "ray")]
         summaries = [json.loads((d / "summary.json").read_text()) for d in dirs]
         assert _without_time(summaries[0]) == _without_time(summaries[1])
@@ -103,7 +106,7 @@ def test_ray_backend_matches_local(tmp_path):
             else:
                 assert np.array_equal(a, b, equal_nan=True), name
     # time columns are there (and measured), just not compared
-    assert all(s["wall_time"] > 0 for s in on_ray)
+    assert all(s.wall_time > 0 for s in on_ray)
 
 
 def test_resume_across_backends(tmp_path):
@@ -113,7 +116,7 @@ def test_resume_across_backends(tmp_path):
     before = {s.run_id: (out / s.run_id / "summary.json").stat().st_mtime_ns for s in specs[:2]}
     summaries = execute(specs, out, backend="ray")  # runs only the two missing
     assert all(is_finished(spec, out) for spec in specs)
-    assert [s["run_id"] for s in summaries] == [spec.run_id for spec in specs]
+    assert [s.run_id for s in summaries] == [spec.run_id for spec in specs]
     for run_id, mtime in before.items():
         assert (out / run_id / "summary.json").stat().st_mtime_ns == mtime
     after = {s.run_id: (out / s.run_id / "summary.json").stat().st_mtime_ns for s in specs}
@@ -130,7 +133,7 @@ def test_execute_ray_skips_finished_runs(tmp_path):
     specs = tiny_sweep()[:2]
     execute(specs, tmp_path, backend="local", workers=1)
     summaries = execute_ray(specs, tmp_path, run_fn=_refuse)
-    assert [s["run_id"] for s in summaries] == [spec.run_id for spec in specs]
+    assert [s.run_id for s in summaries] == [spec.run_id for spec in specs]
 
 
 def _fail_on_seed_1(spec, out_dir):
@@ -157,7 +160,7 @@ def test_core_never_imports_ray_and_the_hint_names_the_extra(tmp_path):
         "import topo_nav.sweep.ray\n"
         "assert not [m for m in sys.modules if m == 'ray' or m.startswith('ray.')], 'ray imported'\n"
         "sys.modules['ray'] = None  # as if Ray were not installed\n"
-        "from topo_nav.runs import RunSpec\n"
+        "from topo_nav.spec import RunSpec\n"
         "from topo_nav.sweep import execute\n"
         "try:\n"
         "    execute([RunSpec('grid-2x2', 'cql', 0, 10)], sys.argv[1], backend='ray')\n"

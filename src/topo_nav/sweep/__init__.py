@@ -18,7 +18,9 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from topo_nav.runs import RunSpec, is_finished, read_summary, run_dir_of, run_one
+from topo_nav.run_files import read_summary, run_dir_of
+from topo_nav.runs import is_finished, run_one
+from topo_nav.spec import RunSpec
 
 BACKENDS = ("local", "ray")
 Progress = Callable[[dict, int, int, bool], None]  # (summary, done, total, skipped)
@@ -81,7 +83,7 @@ def execute(
             raise ValueError(f"unknown ray backend options {sorted(backend_options)}")
         extra = {"num_cpus": workers} if workers else {}
         for summary in execute_ray(todo, out_dir, run_fn=run_one, address=address, **extra):
-            results[summary["run_id"]] = summary
+            results[summary.run_id] = summary
             if progress:
                 progress(summary, len(results), len(specs), False)
     elif todo:

@@ -24,7 +24,6 @@ naming the extra (``pip install "topo-nav[ray]"``) when Ray is missing.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
@@ -32,6 +31,8 @@ import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
+
+from topo_nav.run_files import read_summary, run_dir_of
 
 INSTALL_HINT = 'the Ray backend needs Ray: pip install "topo-nav[ray]"'
 
@@ -43,10 +44,6 @@ def _import_ray():
     except ImportError as error:  # pragma: no cover - exercised only without Ray
         raise ImportError(INSTALL_HINT) from error
     return ray, tune
-
-
-def _summary_path(spec: Any, out_dir: Path) -> Path:
-    return out_dir / spec.run_id / "summary.json"
 
 
 def _finished(spec: Any, out_dir: Path) -> bool:
@@ -117,7 +114,7 @@ def execute_ray(
         finally:
             if started:
                 ray.shutdown()
-    return [json.loads(_summary_path(spec, out_dir).read_text()) for spec in specs]
+    return [read_summary(run_dir_of(spec, out_dir)) for spec in specs]
 
 
 def _run_tune(tune, pending: list, out_dir: Path, run_fn: Callable) -> None:
@@ -128,7 +125,7 @@ def _run_tune(tune, pending: list, out_dir: Path, run_fn: Callable) -> None:
 
     def trainable(config: dict) -> None:
         summary = run_fn(by_id[config["spec"]], Path(out))
-        tune.report({"run_id": config["spec"], **_scalars(summary)})
+        tune.report({"run_id": config["spec"], **_scalars(summary.to_dict())})
 
     storage = tempfile.mkdtemp(prefix="topo_nav_ray_")
     try:

@@ -1,0 +1,132 @@
+"""`RunSpec`: everything one run's result depends on, and the run options it implies.
+
+A spec names a world, an algorithm, a seed, a step budget and options; its ``run_id``
+(``<env>_<algo>_s<seed>_n<steps>`` and, with options, a hash of them) names its directory.
+
+Options (``--set key=value`` on the command line) are split by `registry.split_options`: env
+options (``map``, ``sensor_noise``, ``max_cycles``) go to the world, run options to
+`run_settings`, anything else is a hyperparameter of the algorithm. Run options: ``backend``
+(python|numba, tabular learners), ``log_interval`` (default steps/100), ``eval_interval``
+(default about steps/20, a multiple of the log interval), ``eval_episodes`` (20),
+``final_episodes`` (100).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from topo_nav import registry
+
+
+def _freeze(value: Any) -> Any:
+    if isinstance(value, list | tuple):
+        return tuple(_freeze(v) for v in value)
+    if isinstance(value, dict):
+        raise ValueError(f"option values must be scalars or lists, got {value!r}")
+    return value
+
+
+def _thaw(value: Any) -> Any:
+    return [_thaw(v) for v in value] if isinstance(value, tuple) else value
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything one run's result depends on. `options`: (key, value) pairs (or a dict)."""
+
+    env: str
+    algo: str
+    seed: int
+    steps: int
+    options: tuple = field(default=())
+
+    def __post_init__(self) -> None:
+        registry.env_entry(self.env)
+        registry.algo_entry(self.algo)
+        for name in ("seed", "steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < (name == "steps"):
+                raise ValueError(
+                    f"{name} must be a {'positive' if name == 'steps' else 'non-negative'} integer, got {value!r}"
+                )
+        options = self.options
+        pairs = options.items() if isinstance(options, dict) else options
+        try:
+            normal = tuple(sorted((str(k), _freeze(v)) for k, v in pairs))
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"options must be (key, value) pairs: {error}") from None
+        keys = [k for k, _ in normal]
+        if len(set(keys)) != len(keys):
+            raise ValueError(f"duplicate option keys in {keys}")
+        object.__setattr__(self, "options", normal)
+        if registry.ENVS[self.env].needs_map and "map" not in self.options_dict:
+            raise ValueError(f"env {self.env} needs a map: --map FILE")
+        run_settings(self)  # reject bad run options before any run starts
+
+    @property
+    def options_dict(self) -> dict:
+        return dict(self.options)
+
+    @property
+    def run_id(self) -> str:
+        """``<env>_<algo>_s<seed>_n<steps>`` and, with options, a hash of them."""
+        base = f"{self.env}_{self.algo}_s{self.seed}_n{self.steps}"
+        if not self.options:
+            return base
+        text = json.dumps([[k, _thaw(v)] for k, v in self.options], sort_keys=True)
+        return f"{base}_{hashlib.sha1(text.encode()).hexdigest()[:8]}"
+
+    def to_dict(self) -> dict:
+        return {
+            "env": self.env,
+            "algo": self.algo,
+            "seed": self.seed,
+            "steps": self.steps,
+            "options": {k: _thaw(v) for k, v in self.options},
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> RunSpec:
+        return cls(data["env"], data["algo"], data["seed"], data["steps"], data.get("options", {}))
+
+
+def _int_option(run: dict, key: str, default: int) -> int:
+    value = run.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"run option {key} must be an integer, got {value!r}")
+    return value
+
+
+def run_settings(spec: RunSpec) -> dict:
+    """The run options of `spec` with their defaults filled in."""
+    _, run, _ = registry.split_options(spec.options_dict)
+    default_log = max(1, spec.steps // 100)
+    if "eval_interval" in run and "log_interval" not in run:
+        default_log = math.gcd(default_log, _int_option(run, "eval_interval", 1)) or 1
+    log_interval = _int_option(run, "log_interval", default_log)
+    if log_interval < 1:
+        raise ValueError(f"log_interval must be >= 1, got {log_interval}")
+    default_eval = max(1, round(spec.steps / 20 / log_interval)) * log_interval
+    eval_interval = _int_option(run, "eval_interval", default_eval)
+    if eval_interval < 1 or eval_interval % log_interval:
+        raise ValueError(
+            f"eval_interval ({eval_interval}) must be a positive multiple of log_interval "
+            f"({log_interval})"
+        )
+    settings = {
+        "backend": str(run.get("backend", "python")),
+        "log_interval": log_interval,
+        "eval_interval": eval_interval,
+        "eval_episodes": _int_option(run, "eval_episodes", 20),
+        "final_episodes": _int_option(run, "final_episodes", 100),
+    }
+    if settings["backend"] not in ("python", "numba"):
+        raise ValueError(f"backend must be python or numba, got {settings['backend']!r}")
+    for key in ("eval_episodes", "final_episodes"):
+        if settings[key] < 1:
+            raise ValueError(f"{key} must be >= 1, got {settings[key]}")
+    return settings

@@ -1,0 +1,130 @@
+"""`RunSummary`: what a finished run's ``summary.json`` holds, written and read key for key.
+
+`RunSummary.to_dict` writes the 24 keys of ``summary.json`` in their order; `RunSummary.from_dict`
+reads them back (``references`` and ``steps_to_reference`` may be missing: runs written before
+the belief worlds had reference planners), so existing run directories load unchanged.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, fields
+from typing import Any
+
+from topo_nav.spec import RunSpec
+
+TIME_FIELDS = ("wall_time", "train_time", "eval_time", "steps_per_second", "finished_at")
+# keys that runs written before the reference planners do not have
+_LATER_KEYS = ("references", "steps_to_reference")
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """One finished run.
+
+    Attributes:
+        spec: the run's `RunSpec`; its ``run_id``, ``env``, ``algo``, ``seed`` and ``steps``
+            are properties here and are written beside it.
+        family: ``"tabular"`` (`cql_agents`) or ``"sb3"`` (Stable-Baselines3).
+        hyperparameters: the algorithm's hyperparameters as trained, defaults filled in.
+        settings: the run options with their defaults (`topo_nav.spec.run_settings`).
+        versions: Python's and the packages' versions (None for a package not installed).
+        machine: ``platform``, ``processor``, ``cpu_count``.
+        optimal_value: V*(start) of the world's exact model; None without one.
+        final_evaluation: the final greedy evaluation: the fields of
+            `cql_agents.metrics.Evaluation`, ``return_ratio`` (return / V*, or None) and
+            ``reference_ratio`` (return / Q*-MLS's, or None).
+        coordinated: whether the final evaluation meets `Evaluation.coordinated` (success >= 99%,
+            return >= 98% of V*).
+        steps_to_coordination: the first evaluation step that met it (the budget when only the
+            final evaluation did); None if none did.
+        coordination_checked: ``"periodic"``; ``"final"`` in runs that were evaluated at the
+            end only (``steps_to_coordination`` is then an upper bound).
+        references: under sensor noise, the reference planners' evaluations on the learner's
+            episodes, ``{"eval": {"q_mls": ..., "qmdp": ...}, "final": {...}}`` (each an
+            `Evaluation` as a dict); None elsewhere.
+        steps_to_reference: the first evaluation step whose return reached
+            `topo_nav.evaluation.REFERENCE_SHARE` of Q*-MLS's; None if none did (or no
+            reference).
+        model: the saved model's file name in the run directory.
+        train_time: seconds of training (evaluations excluded).
+        eval_time: seconds of the periodic and final evaluations.
+        wall_time: ``train_time + eval_time``.
+        steps_per_second: ``steps / train_time``.
+        finished_at: local time the run finished, ``%Y-%m-%dT%H:%M:%S%z``.
+    """
+
+    spec: RunSpec
+    family: str
+    hyperparameters: dict[str, Any]
+    settings: dict[str, Any]
+    versions: dict[str, str | None]
+    machine: dict[str, Any]
+    optimal_value: float | None
+    final_evaluation: dict[str, Any]
+    coordinated: bool
+    steps_to_coordination: int | None
+    coordination_checked: str
+    references: dict[str, dict] | None
+    steps_to_reference: int | None
+    model: str
+    train_time: float
+    eval_time: float
+    wall_time: float
+    steps_per_second: float
+    finished_at: str
+
+    @property
+    def run_id(self) -> str:
+        return self.spec.run_id
+
+    @property
+    def env(self) -> str:
+        return self.spec.env
+
+    @property
+    def algo(self) -> str:
+        return self.spec.algo
+
+    @property
+    def seed(self) -> int:
+        return self.spec.seed
+
+    @property
+    def steps(self) -> int:
+        return self.spec.steps
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``summary.json`` keys, in the file's order."""
+        spec = self.spec
+        head = {
+            "run_id": spec.run_id,
+            "spec": spec.to_dict(),
+            "env": spec.env,
+            "algo": spec.algo,
+            "seed": spec.seed,
+            "steps": spec.steps,
+        }
+        return head | {f.name: getattr(self, f.name) for f in fields(self) if f.name != "spec"}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunSummary:
+        """The summary of a ``summary.json``'s contents (a KeyError names a missing key)."""
+        values = {
+            f.name: data.get(f.name) if f.name in _LATER_KEYS else data[f.name]
+            for f in fields(cls)
+            if f.name != "spec"
+        }
+        return cls(spec=RunSpec.from_dict(data["spec"]), **values)
+
+    def to_json(self) -> str:
+        """``summary.json``'s text (numpy scalars as numbers, tuples and sets as lists)."""
+        return json.dumps(self.to_dict(), indent=2, default=_json_default) + "\n"
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "item"):
+        return value.item()
+    if isinstance(value, tuple | set):
+        return list(value)
+    return str(value)
