@@ -229,28 +229,30 @@ def test_run_spec_ids_and_settings():
 
 
 def test_ray_backend_dispatch(tmp_path, monkeypatch):
-    import types
-
-    from topo_nav import sweep as backends
+    from topo_nav import sweep
     from topo_nav.spec import RunSpec
 
     calls = []
 
-    def execute_ray(specs, out_dir, run_fn, address=None):
-        calls.append((len(specs), address))
-        return [run_fn(spec, out_dir) for spec in specs]
+    def run(pending, out_dir, run_fn, on_done, workers=None, address=None):
+        calls.append((len(pending), address))
+        for spec in pending:
+            on_done(run_fn(spec, out_dir))
+        return []
 
-    fake = types.ModuleType("topo_nav.sweep.ray")
-    fake.execute_ray = execute_ray
-    monkeypatch.setitem(sys.modules, "topo_nav.sweep.ray", fake)
+    monkeypatch.setattr(sweep.ray, "run", run)
     specs = [
         RunSpec("grid-2x2", "cql", s, 200, {"eval_episodes": 2, "final_episodes": 2})
         for s in (0, 1)
     ]
-    summaries = backends.execute(specs, tmp_path, backend="ray", address="auto")
+    summaries = sweep.execute(specs, tmp_path, backend="ray", address="auto")
     assert calls == [(2, "auto")] and [s.run_id for s in summaries] == [s.run_id for s in specs]
-    backends.execute(specs, tmp_path, backend="ray")  # all finished: nothing dispatched
+    sweep.execute(specs, tmp_path, backend="ray")  # all finished: nothing dispatched
     assert len(calls) == 1
+    with pytest.raises(ValueError, match=r"unknown local backend options \['address'\]"):
+        sweep.execute(specs, tmp_path, address="auto")
+    with pytest.raises(ValueError, match="lists a run twice"):
+        sweep.execute(specs + specs[:1], tmp_path, backend="ray")
 
 
 def test_train_sb3_is_evaluated_periodically(tmp_path, capsys):

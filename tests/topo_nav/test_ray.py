@@ -27,7 +27,7 @@ from topo_nav.runs import is_finished  # noqa: E402
 from topo_nav.spec import RunSpec  # noqa: E402
 from topo_nav.summary import TIME_FIELDS  # noqa: E402
 from topo_nav.sweep import SweepError, execute  # noqa: E402
-from topo_nav.sweep.ray import INSTALL_HINT, execute_ray  # noqa: E402
+from topo_nav.sweep.ray import INSTALL_HINT  # noqa: E402
 
 # RLlib re-registers its gymnasium env id on every build
 pytestmark = pytest.mark.filterwarnings("ignore:.*Overriding environment:UserWarning")
@@ -50,7 +50,7 @@ def tiny_sweep() -> list[RunSpec]:
 
 @pytest.fixture(scope="module", autouse=True)
 def ray_session():
-    """One local Ray for the module: execute_ray reuses a session it did not start."""
+    """One local Ray for the module: the Ray backend reuses a session it did not start."""
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
     yield
     ray.shutdown()
@@ -129,10 +129,10 @@ def _refuse(spec, out_dir):
     raise AssertionError(f"{spec.run_id} is finished and must not run again")
 
 
-def test_execute_ray_skips_finished_runs(tmp_path):
+def test_ray_skips_finished_runs(tmp_path):
     specs = tiny_sweep()[:2]
     execute(specs, tmp_path, backend="local", workers=1)
-    summaries = execute_ray(specs, tmp_path, run_fn=_refuse)
+    summaries = execute(specs, tmp_path, backend="ray", run_fn=_refuse)
     assert [s.run_id for s in summaries] == [spec.run_id for spec in specs]
 
 
@@ -149,7 +149,7 @@ def test_a_failed_run_names_itself_and_the_others_finish(tmp_path):
     with pytest.raises(
         SweepError, match=r"1 of 2 runs failed on Ray; first grid-2x2_cql_s1.*cursed"
     ):
-        execute_ray(specs, tmp_path, run_fn=_fail_on_seed_1)
+        execute(specs, tmp_path, backend="ray", run_fn=_fail_on_seed_1)
     assert is_finished(specs[0], tmp_path) and not is_finished(specs[1], tmp_path)
 
 
@@ -157,7 +157,7 @@ def test_core_never_imports_ray_and_the_hint_names_the_extra(tmp_path):
     code = (
         "import sys\n"
         "import topo_nav_env, cql_agents, topo_nav.sweep, topo_nav.cli\n"
-        "import topo_nav.sweep.ray\n"
+        "import topo_nav.sweep.ray, topo_nav.sweep.local\n"
         "assert not [m for m in sys.modules if m == 'ray' or m.startswith('ray.')], 'ray imported'\n"
         "sys.modules['ray'] = None  # as if Ray were not installed\n"
         "from topo_nav.spec import RunSpec\n"

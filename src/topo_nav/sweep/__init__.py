@@ -1,48 +1,61 @@
-"""Where a sweep's runs execute.
+"""Many runs: `execute` runs a sweep's specs on a backend, skipping the runs already finished.
 
-`execute(specs, out_dir)` returns one summary per spec, in order. Finished runs (a matching
-``summary.json`` in ``out_dir/<run_id>/``) are read back, not recomputed, so an interrupted
-sweep resumes where it stopped. Every run is seeded by its spec alone, so results do not depend
-on the backend or the worker count.
+```python
+from topo_nav.spec import RunSpec
+from topo_nav.sweep import execute
+summaries = execute([RunSpec("grid-3x3", "cql", seed, 100_000) for seed in range(10)], "runs/g3")
+```
 
-- ``"local"``: a `concurrent.futures.ProcessPoolExecutor` of ``workers`` processes (default
+`execute(specs, out_dir)` returns one `RunSummary` per spec, in order. What every backend shares
+is done here, once: the checks (backend, workers, no run listed twice, `out_dir` writable), the
+finished runs (a matching ``summary.json`` in ``out_dir/<run_id>/``) read back rather than
+recomputed, so an interrupted sweep resumes where it stopped whichever backend wrote them, and the
+report of failed runs (`SweepError`). Every run is seeded by its spec alone, so results do not
+depend on the backend or the worker count. The backends run the pending specs only:
+
+- ``"local"`` (`topo_nav.sweep.local`): a process pool of ``workers`` processes (default
   ``os.cpu_count()``, never more than the runs left); ``workers=1`` runs in this process.
-- ``"ray"``: `topo_nav.sweep.ray.execute_ray` (a Ray cluster; ``address=`` option).
+- ``"ray"`` (`topo_nav.sweep.ray`): Ray Tune, one CPU per run (``address=`` option; ``workers``
+  sets the CPUs of a local Ray).
+
+Each backend is a module with ``run(pending, out_dir, run_fn, on_done, workers, **options)``
+that calls ``on_done(summary)`` per finished run and returns the failures as
+``(run_id, reason, error)``; the other runs go on when one fails.
 """
 
 from __future__ import annotations
 
-import multiprocessing
-import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from topo_nav.run_files import read_summary, run_dir_of
-from topo_nav.runs import is_finished, run_one
+from topo_nav.run_files import check_writable
+from topo_nav.runs import RunFn, finished_summary, run_one
 from topo_nav.spec import RunSpec
+from topo_nav.summary import RunSummary
+from topo_nav.sweep import local, ray
 
-BACKENDS = ("local", "ray")
-Progress = Callable[[dict, int, int, bool], None]  # (summary, done, total, skipped)
+BACKENDS = {"local": local, "ray": ray}
+BACKEND_OPTIONS = {"local": (), "ray": ("address",)}
+Progress = Callable[[RunSummary, int, int, bool], None]  # (summary, done, total, skipped)
 
 
 class SweepError(RuntimeError):
     """Some runs of a sweep failed (the others are written and will be skipped on resume)."""
 
 
-def check_writable(out_dir: Path) -> None:
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        probe = out_dir / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as error:
-        raise OSError(f"cannot write to {out_dir}: {error.strerror or error}") from None
-
-
-def _run_in_worker(spec: RunSpec, out_dir: str) -> dict:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    return run_one(spec, out_dir)
+def pending_runs(
+    specs: Sequence[RunSpec], out_dir: Path
+) -> tuple[dict[str, RunSummary], list[RunSpec]]:
+    """(summaries of the finished runs by run id, the specs still to run), in spec order."""
+    finished: dict[str, RunSummary] = {}
+    pending: list[RunSpec] = []
+    for spec in specs:
+        summary = finished_summary(spec, out_dir)
+        if summary is None:
+            pending.append(spec)
+        else:
+            finished[spec.run_id] = summary
+    return finished, pending
 
 
 def execute(
@@ -51,93 +64,52 @@ def execute(
     backend: str = "local",
     workers: int | None = None,
     progress: Progress | None = None,
+    run_fn: RunFn = run_one,
     **backend_options,
-) -> list[dict]:
-    """Run every spec not yet finished in `out_dir`; the summaries of all, in spec order."""
+) -> list[RunSummary]:
+    """Run every spec not yet finished in `out_dir`; the summaries of all, in spec order.
+
+    `run_fn` (``run_fn(spec, out_dir) -> RunSummary``, default `topo_nav.runs.run_one`) runs
+    one spec; the backends pickle it by reference, so it must live in an importable module.
+    """
     if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        raise ValueError(f"backend must be one of {tuple(BACKENDS)}, got {backend!r}")
     if workers is not None and (
         isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
     ):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    unknown = sorted(set(backend_options) - set(BACKEND_OPTIONS[backend]))
+    if unknown:
+        raise ValueError(f"unknown {backend} backend options {unknown}")
     specs = list(specs)
     ids = [spec.run_id for spec in specs]
     if len(set(ids)) != len(ids):
         raise ValueError("the sweep lists a run twice")
     out_dir = Path(out_dir)
     check_writable(out_dir)
-    results: dict[str, dict] = {}
-    todo: list[RunSpec] = []
+    finished, pending = pending_runs(specs, out_dir)
+    results: dict[str, RunSummary] = {}
     for spec in specs:
-        if is_finished(spec, out_dir):
-            results[spec.run_id] = read_summary(run_dir_of(spec, out_dir))
+        if spec.run_id in finished:
+            results[spec.run_id] = finished[spec.run_id]
             if progress:
                 progress(results[spec.run_id], len(results), len(specs), True)
-        else:
-            todo.append(spec)
-    if todo and backend == "ray":
-        from topo_nav.sweep.ray import execute_ray
 
-        address = backend_options.pop("address", None)
-        if backend_options:
-            raise ValueError(f"unknown ray backend options {sorted(backend_options)}")
-        extra = {"num_cpus": workers} if workers else {}
-        for summary in execute_ray(todo, out_dir, run_fn=run_one, address=address, **extra):
-            results[summary.run_id] = summary
-            if progress:
-                progress(summary, len(results), len(specs), False)
-    elif todo:
-        if backend_options:
-            raise ValueError(f"unknown local backend options {sorted(backend_options)}")
-        _execute_local(todo, out_dir, workers, results, len(specs), progress)
+    def on_done(summary: RunSummary) -> None:
+        results[summary.run_id] = summary
+        if progress:
+            progress(summary, len(results), len(specs), False)
+
+    if pending:
+        module = BACKENDS[backend]
+        failures = module.run(pending, out_dir, run_fn, on_done, workers, **backend_options)
+        if failures:
+            run_id, reason, error = failures[0]
+            where = " on Ray" if backend == "ray" else ""
+            raise SweepError(
+                f"{len(failures)} of {len(pending)} runs failed{where}; first {run_id}: {reason}"
+            ) from error
     missing = [i for i in ids if i not in results]
     if missing:
         raise SweepError(f"{len(missing)} runs returned no result, first {missing[0]}")
     return [results[i] for i in ids]
-
-
-def _execute_local(
-    todo: list[RunSpec],
-    out_dir: Path,
-    workers: int | None,
-    results: dict[str, dict],
-    total: int,
-    progress: Progress | None,
-) -> None:
-    workers = min(workers or os.cpu_count() or 1, len(todo))
-    failures: list[tuple[str, BaseException]] = []
-    if workers == 1:
-        for spec in todo:
-            try:
-                results[spec.run_id] = run_one(spec, out_dir)
-            except (KeyboardInterrupt, SystemExit):
-                raise
-            except Exception as error:  # noqa: BLE001 - reported below, the sweep goes on
-                failures.append((spec.run_id, error))
-                continue
-            if progress:
-                progress(results[spec.run_id], len(results), total, False)
-    else:
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-            futures = {pool.submit(_run_in_worker, spec, str(out_dir)): spec for spec in todo}
-            try:
-                for future in as_completed(futures):
-                    spec = futures[future]
-                    try:
-                        results[spec.run_id] = future.result()
-                    except Exception as error:  # noqa: BLE001
-                        failures.append((spec.run_id, error))
-                        continue
-                    if progress:
-                        progress(results[spec.run_id], len(results), total, False)
-            except KeyboardInterrupt:
-                for future in futures:
-                    future.cancel()
-                raise
-    if failures:
-        run_id, error = failures[0]
-        raise SweepError(
-            f"{len(failures)} of {len(todo)} runs failed; first {run_id}: "
-            f"{type(error).__name__}: {error}"
-        )

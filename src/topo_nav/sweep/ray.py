@@ -1,25 +1,24 @@
-"""The Ray backend of the sweeps: the same runs through Ray Tune, one CPU per run.
+"""The Ray backend of the sweeps: the pending runs through Ray Tune, one CPU per run.
 
 ```python
-from topo_nav.sweep.ray import execute_ray
-summaries = execute_ray(specs, "runs/", run_fn=run_one)              # local Ray
-summaries = execute_ray(specs, "runs/", run_fn=run_one, address="auto")  # a running cluster
+execute(specs, "runs/", backend="ray")                   # a local Ray (or $RAY_ADDRESS)
+execute(specs, "runs/", backend="ray", address="auto")   # a running cluster
 ```
 
-`execute_ray` connects to ``address`` (or ``$RAY_ADDRESS``), or starts a local Ray with one CPU
-per core when neither is set. Each pending spec becomes one Tune trial (a grid search over the
-specs, ``{"cpu": 1}`` each) whose function trainable calls ``run_fn(spec, out_dir)`` and reports
-the summary it returns. ``run_fn`` writes ``out_dir/<run_id>/metrics.csv`` and ``summary.json``
-exactly as the local backend does, so the results have the same layout and, per seed, the same
-values apart from the columns that measure time; specs already finished in ``out_dir`` (by either
-backend) are skipped, which is how a sweep resumes. Tune's own bookkeeping goes to a temporary
-directory that is removed afterwards; ``out_dir`` holds only the runs.
+`run` connects to ``address`` (or ``$RAY_ADDRESS``), or starts a local Ray with one CPU per core
+(``workers`` CPUs if given) when neither is set. Each pending spec becomes one Tune trial (a grid
+search over the run ids, ``{"cpu": 1}`` each) whose function trainable calls ``run_fn(spec,
+out_dir)``; ``run_fn`` writes ``out_dir/<run_id>/metrics.csv`` and ``summary.json`` exactly as
+on the local backend, so the results have the same layout and, per seed, the same values apart
+from the columns that measure time. Tune's own bookkeeping goes to a temporary directory that is
+removed afterwards; ``out_dir`` holds only the runs. Which runs are pending is decided by
+`topo_nav.sweep.execute`, the same for every backend.
 
 On a cluster, ``out_dir`` must be on a file system every node sees (NFS, a mounted bucket): the
 runs write there from whichever node Tune places them on.
 
-Ray is optional: nothing else in the package imports this module, and it raises an ImportError
-naming the extra (``pip install "topo-nav[ray]"``) when Ray is missing.
+Ray is optional: it is imported only when a sweep runs here, and a missing Ray raises an
+ImportError naming the extra (``pip install "topo-nav[ray]"``).
 """
 
 from __future__ import annotations
@@ -28,11 +27,14 @@ import logging
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from topo_nav.run_files import read_summary, run_dir_of
+from topo_nav.runs import RunFn
+from topo_nav.spec import RunSpec
+from topo_nav.summary import RunSummary
 
 INSTALL_HINT = 'the Ray backend needs Ray: pip install "topo-nav[ray]"'
 
@@ -44,18 +46,6 @@ def _import_ray():
     except ImportError as error:  # pragma: no cover - exercised only without Ray
         raise ImportError(INSTALL_HINT) from error
     return ray, tune
-
-
-def _finished(spec: Any, out_dir: Path) -> bool:
-    from topo_nav.runs import is_finished
-
-    return bool(is_finished(spec, out_dir))
-
-
-def _default_run_fn() -> Callable:
-    from topo_nav.runs import run_one
-
-    return run_one
 
 
 def _init_ray(ray, address: str | None, num_cpus: int | None) -> bool:
@@ -75,49 +65,50 @@ def _init_ray(ray, address: str | None, num_cpus: int | None) -> bool:
     return True
 
 
-def execute_ray(
-    specs: Iterable[Any],
-    out_dir: str | os.PathLike,
-    run_fn: Callable[[Any, Path], dict] | None = None,
+def run(
+    pending: list[RunSpec],
+    out_dir: Path,
+    run_fn: RunFn,
+    on_done: Callable[[RunSummary], None],
+    workers: int | None = None,
     address: str | None = None,
-    *,
-    num_cpus: int | None = None,
-) -> list[dict]:
-    """Run every unfinished spec through Ray Tune; return the summaries of all specs, in order.
+) -> list[tuple[str, str, BaseException]]:
+    """Run `pending` as Tune trials; `on_done` per run (in spec order) once all have finished.
 
     Args:
-        specs: `RunSpec`-like objects (picklable, with a ``run_id``).
-        out_dir: where each run writes ``<run_id>/metrics.csv`` and ``<run_id>/summary.json``.
-        run_fn: ``run_fn(spec, out_dir) -> summary dict``; default `topo_nav.runs.run_one`.
-            Ray pickles it by reference: it must live in a module the workers can import, or in
-            ``__main__`` (else ``ray.cloudpickle.register_pickle_by_value(its_module)``).
+        pending: the specs to run (picklable, each with its ``run_id``).
+        out_dir: where each run writes ``<run_id>/``.
+        run_fn: ``run_fn(spec, out_dir) -> RunSummary``. Ray pickles it by reference: it must
+            live in a module the workers can import, or in ``__main__`` (else
+            ``ray.cloudpickle.register_pickle_by_value(its_module)``).
+        on_done: called with each run's summary, read back from ``out_dir``, when none failed.
+        workers: CPUs of a local Ray (default ``os.cpu_count()``); ignored with an address.
         address: a Ray cluster address; default ``$RAY_ADDRESS``, else a local Ray.
-        num_cpus: CPUs of a local Ray (default ``os.cpu_count()``); ignored with an address.
 
     A Ray session already initialised by the caller is reused (and left running); one this call
-    starts is shut down at the end. The other runs go on when one fails; then it raises
-    `topo_nav.sweep.SweepError` naming the first failure.
+    starts is shut down at the end. The other runs go on when one fails; the failures are
+    returned as ``(run_id, reason, error)``, the reason being the last line of Ray's error.
     """
     ray, tune = _import_ray()
     out_dir = Path(out_dir).resolve()  # trials run with another working directory
-    out_dir.mkdir(parents=True, exist_ok=True)
-    run_fn = run_fn or _default_run_fn()
-    specs = list(specs)
-    ids = [spec.run_id for spec in specs]
-    if len(set(ids)) != len(ids):
-        raise ValueError("two specs share one run_id: a sweep must not repeat a run")
-    pending = [spec for spec in specs if not _finished(spec, out_dir)]
-    if pending:
-        started = _init_ray(ray, address, num_cpus)
-        try:
-            _run_tune(tune, pending, out_dir, run_fn)
-        finally:
-            if started:
-                ray.shutdown()
-    return [read_summary(run_dir_of(spec, out_dir)) for spec in specs]
+    started = _init_ray(ray, address, workers)
+    try:
+        failures = _run_tune(tune, pending, out_dir, run_fn)
+    finally:
+        if started:
+            ray.shutdown()
+    if failures:
+        return failures
+    for spec in pending:
+        summary = read_summary(run_dir_of(spec, out_dir))
+        if summary is not None:
+            on_done(summary)
+    return []
 
 
-def _run_tune(tune, pending: list, out_dir: Path, run_fn: Callable) -> None:
+def _run_tune(
+    tune, pending: list[RunSpec], out_dir: Path, run_fn: RunFn
+) -> list[tuple[str, str, BaseException]]:
     out = str(out_dir)
     # Tune's variant resolution rebuilds containers (a frozen dataclass comes back as a tuple),
     # so the grid is over run ids and the trainable looks its spec up.
@@ -161,15 +152,13 @@ def _run_tune(tune, pending: list, out_dir: Path, run_fn: Callable) -> None:
         failed = [(result.config["spec"], result.error) for result in grid if result.error]
     finally:
         shutil.rmtree(storage, ignore_errors=True)
-    if failed:
-        from topo_nav.sweep import SweepError
+    return [(run_id, _last_line(error), error) for run_id, error in failed]
 
-        run_id, error = failed[0]
-        lines = [line for line in str(error).strip().splitlines() if line.strip()]
-        raise SweepError(
-            f"{len(failed)} of {len(pending)} runs failed on Ray; first {run_id}: "
-            f"{lines[-1] if lines else type(error).__name__}"
-        ) from error
+
+def _last_line(error: BaseException) -> str:
+    """The last line of a Ray error (its message; the lines before are the remote traceback)."""
+    lines = [line for line in str(error).strip().splitlines() if line.strip()]
+    return lines[-1] if lines else type(error).__name__
 
 
 def _scalars(summary: dict) -> dict:
