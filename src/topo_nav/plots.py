@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from topo_nav.experiments import PAPER_FIGURES, curves, group_runs, mean_band
+from topo_nav.results import curves, group_runs, mean_band
 from topo_nav.run_files import METRICS, read_metrics, read_summary
 
+PAPER_FIGURES = {"grid-2x2": "Fig. 4", "grid-3x3": "Fig. 5", "maze-belief": "Fig. 7"}
 PANELS = (
     ("cumulative_reward", "cumulative reward"),
     ("coordination_probability", "probability of coordination"),
