@@ -19,6 +19,17 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from cql_agents.metrics import evaluate
+from topo_nav import plots, registry
+from topo_nav.episode import OptimalPolicy, play
+from topo_nav.experiments import run_experiment
+from topo_nav.registry import ALGOS, ENVS, UnknownName
+from topo_nav.run_files import check_writable
+from topo_nav.runs import load_run, train_run
+from topo_nav.spec import RunSpec
+from topo_nav.summary import RunSummary
+from topo_nav.sweep import SweepError
+
 PROG = "topo-nav"
 
 
@@ -101,8 +112,6 @@ def _options(args: argparse.Namespace) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from topo_nav.registry import ALGOS, ENVS
-
     parser = _Parser(prog=PROG, description="Coordinated multi-robot learning on topological maps.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
@@ -178,7 +187,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ---------------------------------------------------------------------- commands
 def cmd_envs(args: argparse.Namespace) -> None:
-    from topo_nav import registry
 
     print(f"{'env':<12} {'joint states':>12} {'joint actions':>13}  description")
     for name, entry in registry.ENVS.items():
@@ -186,20 +194,13 @@ def cmd_envs(args: argparse.Namespace) -> None:
         if entry.needs_map and not options:
             print(f"{name:<12} {'-':>12} {'-':>13}  {entry.description}")
             continue
-        note = ""
-        try:
-            env = registry.make_env_fn(name, options)()
-        except ValueError as error:
-            if name != "maze-belief":
-                raise
-            env, note = registry.make_env_fn("maze")(), f" [unavailable: {error}]"
-        model = registry.base_model(env)
+        model = registry.base_model(registry.make_env_fn(name, options)())
         states = f"{model.num_states:,}" if model is not None else "?"
         actions = f"{model.num_joint_actions:,}" if model is not None else "?"
-        print(f"{name:<12} {states:>12} {actions:>13}  {entry.description}{note}")
+        print(f"{name:<12} {states:>12} {actions:>13}  {entry.description}")
 
 
-def _describe(summary: dict) -> list[str]:
+def _describe(summary: RunSummary) -> list[str]:
     final = summary.final_evaluation
     v_star = summary.optimal_value
     ratio = f" / V* {v_star:.3f} ({final['return_ratio']:.3f})" if v_star else ""
@@ -221,10 +222,6 @@ def _describe(summary: dict) -> list[str]:
 
 
 def cmd_train(args: argparse.Namespace) -> None:
-    from topo_nav import registry
-    from topo_nav.run_files import check_writable
-    from topo_nav.runs import train_run
-    from topo_nav.spec import RunSpec
 
     options = _options(args)
     if args.backend != "python":
@@ -240,9 +237,6 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
-    from cql_agents.metrics import evaluate
-    from topo_nav import registry
-    from topo_nav.runs import load_run
 
     summary, policy, env_fn = load_run(args.run)
     env = env_fn()
@@ -260,29 +254,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
     print("coordinated" if result.coordinated(v_star) else "not coordinated")
 
 
-class _OptimalPolicy:
-    """Greedy on Q* of the exact model, acting on the true joint state (a reference)."""
-
-    def __init__(self, env) -> None:
-        from topo_nav_env.solve import optimal_q
-
-        self.env = env.unwrapped
-        self.model = self.env.model
-        self.q = optimal_q(self.model)
-
-    def predict(self, observations: dict) -> dict:
-        joint = int(self.q[self.env.joint_state].argmax())
-        actions = self.model.decode_actions(joint)
-        return {
-            a: int(x)
-            for a, x in zip(self.env.possible_agents, actions, strict=True)
-            if a in observations
-        }
-
-
 def cmd_render(args: argparse.Namespace) -> None:
-    from topo_nav import registry
-    from topo_nav.runs import load_run
 
     mode = "rgb_array" if args.gif or args.png else "ansi"
     if args.run:
@@ -296,31 +268,24 @@ def cmd_render(args: argparse.Namespace) -> None:
             raise CLIError("render needs --env NAME or --run RUN")
         options = {"map": args.map} if args.map else {}
         env = registry.make_env_fn(args.env, options, render_mode=mode)()
-        policy, name, label = _OptimalPolicy(env), args.env, "the Q*-optimal policy"
-    base = env.unwrapped
-    observations, _ = env.reset(seed=args.seed)
-    frames, total, steps, collisions = [base.render()], 0.0, 0, 0
-    gamma = base.model.gamma
-    while env.agents and steps < args.max_steps:
-        observations, rewards, _, _, infos = env.step(policy.predict(observations))
-        total += gamma**steps * next(iter(rewards.values()))
-        collisions += any(info.get("collision", False) for info in infos.values())
-        steps += 1
-        frames.append(base.render())
-    summary_line = f"{name}, {label}: {steps} steps, discounted return {total:.3f}, {collisions} collision steps"
+        policy, name, label = OptimalPolicy(env), args.env, "the Q*-optimal policy"
+    episode = play(env, policy, seed=args.seed, max_steps=args.max_steps)
+    frames = episode.frames
+    summary_line = (
+        f"{name}, {label}: {episode.steps} steps, discounted return "
+        f"{episode.discounted_return:.3f}, {episode.collision_steps} collision steps"
+    )
     if mode == "ansi":
         for k, frame in enumerate(frames):
             print(f"step {k}\n{frame}")
         print(summary_line)
         return
-    from topo_nav import plots
-
     path = plots.frames_gif(frames, args.gif) if args.gif else plots.frames_png(frames, args.png)
     print(summary_line)
     print(f"wrote {path} ({len(frames)} frames)")
 
 
-def _progress(summary: dict, done: int, total: int, skipped: bool) -> None:
+def _progress(summary: RunSummary, done: int, total: int, skipped: bool) -> None:
     if skipped:
         state = "finished earlier, skipped"
     else:
@@ -334,7 +299,6 @@ def _progress(summary: dict, done: int, total: int, skipped: bool) -> None:
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
-    from topo_nav.experiments import run_experiment
 
     algos = None
     if args.algo:
@@ -366,8 +330,6 @@ def cmd_bench(args: argparse.Namespace) -> None:
 
 
 def cmd_plot(args: argparse.Namespace) -> None:
-    from topo_nav import plots
-
     for path in plots.plot(args.out, args.to, args.prefix):
         print(f"wrote {path}")
 
@@ -394,8 +356,6 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exit_:
         return exit_.code if isinstance(exit_.code, int) else 2
-    from topo_nav.registry import UnknownName
-    from topo_nav.sweep import SweepError
 
     try:
         COMMANDS[args.command](args)

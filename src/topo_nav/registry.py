@@ -21,6 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cql_agents.team import ALGORITHMS
+from topo_nav_env import grid_v0, maze_v0, topo_v0
+from topo_nav_env.planners import QMDP, QStarMLS
+from topo_nav_env.solve import optimal_q
+from topo_nav_env.wrappers import BeliefStateWrapper
+
 ENV_OPTIONS = ("map", "sensor_noise", "max_cycles")
 RUN_OPTIONS = (
     "backend",
@@ -46,8 +52,6 @@ class EnvEntry:
 
 def _grid(size: int) -> Callable[..., Any]:
     def build(options: dict, **kwargs):
-        from topo_nav_env import grid_v0
-
         return grid_v0.parallel_env(size=size, **_common(options), **kwargs)
 
     return build
@@ -58,28 +62,16 @@ def _common(options: dict) -> dict:
 
 
 def _maze(options: dict, **kwargs):
-    from topo_nav_env import maze_v0
-
     return maze_v0.parallel_env(**_common(options), **kwargs)
 
 
 def _maze_belief(options: dict, **kwargs):
-    from topo_nav_env import maze_v0
-
-    try:
-        from topo_nav_env.wrappers import BeliefStateWrapper
-    except ImportError as error:
-        raise ValueError(
-            f"maze-belief needs topo_nav_env.wrappers.BeliefStateWrapper: {error}"
-        ) from None
     noise = float(options.get("sensor_noise", 0.1))
     base = maze_v0.parallel_env(**_common(options), **kwargs)
     return BeliefStateWrapper(base, sensor_noise=noise, output="mls")
 
 
 def _topo(options: dict, **kwargs):
-    from topo_nav_env import topo_v0
-
     if "map" not in options:
         raise ValueError("env topo needs a map: --map FILE (an ASCII map or a JSON adjacency file)")
     return topo_v0.parallel_env(**load_map(str(options["map"])), **_common(options), **kwargs)
@@ -165,8 +157,6 @@ def base_model(env: Any):
 
 def optimal_value(env: Any) -> float | None:
     """V*(start) of the env's exact model (value iteration, cached per model), or None."""
-    from topo_nav_env.solve import optimal_q
-
     model = base_model(env)
     if model is None:
         return None
@@ -177,9 +167,6 @@ def reference_policies(env: Any) -> dict[str, Any]:
     """Planners that act on what the learners see, as their reference: on a belief-wrapped
     world Q*-MLS (the paper's rule with the true Q*) and QMDP (`topo_nav_env.planners`); none
     elsewhere (there V* is the reference)."""
-    from topo_nav_env.planners import QMDP, QStarMLS
-    from topo_nav_env.wrappers import BeliefStateWrapper
-
     if not isinstance(env, BeliefStateWrapper):
         return {}
     return {"q_mls": QStarMLS(env), "qmdp": QMDP(env)}
@@ -194,8 +181,6 @@ class AlgoEntry:
 
 
 def _tabular_entries() -> dict[str, AlgoEntry]:
-    from cql_agents.team import ALGORITHMS
-
     return {
         name: AlgoEntry(name, "tabular", (cls.__doc__ or name).strip().splitlines()[0])
         for name, cls in ALGORITHMS.items()
@@ -228,9 +213,7 @@ def algo_entry(name: str) -> AlgoEntry:
     return ALGOS[name]
 
 
-def tabular_class(name: str):
-    from cql_agents.team import ALGORITHMS
-
+def tabular_class(name: str) -> type:
     return ALGORITHMS[name]
 
 
