@@ -4,7 +4,9 @@
 directory, per world ``curves_<env>.png`` (cumulative reward, probability of coordination and the
 greedy policy's discounted return / V* against steps; mean and 95% band over seeds, one line per
 algorithm) and, when several algorithms ran, ``final_<env>.png`` (final success rate and
-return / V* per algorithm). matplotlib (Agg backend) is imported only here.
+return / V* per algorithm); the numbers come from `topo_nav.results`. `frames_png` and
+`frames_gif` draw the frames of an episode (``topo-nav render``). matplotlib (Agg backend) is
+imported only here, when a figure is drawn.
 """
 
 from __future__ import annotations
