@@ -1,13 +1,12 @@
-"""The sweeps behind the README: the paper's experiments and the comparison of algorithms.
+"""Aggregation of run directories into tables: the numbers behind ``paper.md`` and the figures.
 
-- `paper`: the paper's Figs. 4, 5 and 7, CQL on grid-2x2, grid-3x3 and maze-belief: cumulative
-  reward and probability of coordination against steps, mean and 95% band over the seeds.
-- `compare`: every algorithm on grid-2x2, grid-3x3, maze and maze-belief; a table per world
-  (`compare_table`) of steps to coordination, final success and collision rates, discounted
-  return / V*, wall time and steps/s.
-
-Both write their runs into ``out`` (resumable, see `cql_agents.bench.backends`), then
-``paper.md`` / ``compare.md`` (tables over every finished run in ``out``) and PNGs (`plots`).
+- `find_runs`, `group_runs`: the finished runs under an output directory, by world and by
+  (algorithm, budget);
+- `curves`, `mean_band`, `t95`: mean and 95% confidence band over seeds of metrics columns;
+- `coordination_cell`, `stays_coordinated`, `table_row`, `compare_table`: one markdown table per
+  world (steps to coordination, final success and collision rates, discounted return / V*,
+  coordination probability at the end, whether it stays coordinated, wall time and steps/s),
+  and under sensor noise a second one against the reference planners.
 """
 
 from __future__ import annotations
@@ -20,27 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from cql_agents.bench import registry
-from cql_agents.bench.backends import execute
-from cql_agents.bench.runs import REFERENCE_SHARE, RunSpec, read_metrics, read_summary
+from topo_nav import registry
+from topo_nav.evaluation import REFERENCE_SHARE
+from topo_nav.run_files import METRICS, read_metrics, read_summary
+from topo_nav.summary import RunSummary
 
-# default step budgets per run (override with --steps)
-PAPER = {"grid-2x2": 20_000, "grid-3x3": 100_000, "maze-belief": 5_000_000}
-# default run options per world (options given by the caller win): the belief maze needs
-# millions of steps (the compiled backend) and hundreds of evaluation episodes (SE ~2% of Q*-MLS,
-# ~1% for the final evaluation)
-WORLD_OPTIONS = {
-    "maze-belief": {
-        "backend": "numba",
-        "eval_interval": 250_000,
-        "eval_episodes": 500,
-        "final_episodes": 3_000,
-    },
-}
 STEADY_SUCCESS = 0.97  # "stays coordinated": no later evaluation below this success rate
-PAPER_FIGURES = {"grid-2x2": "Fig. 4", "grid-3x3": "Fig. 5", "maze-belief": "Fig. 7"}
-COMPARE = {"grid-2x2": 20_000, "grid-3x3": 100_000, "maze": 300_000, "maze-belief": 300_000}
-EXPERIMENTS = ("paper", "compare")
+Runs = list[tuple[Path, RunSummary]]  # (run dir, summary) of the seeds of one (algo, budget)
 
 # two-sided 95% Student t quantiles by degrees of freedom (normal beyond 30)
 _T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
@@ -53,109 +38,23 @@ def t95(n: int) -> float:
     return _T95[n - 2] if 2 <= n <= 31 else (1.96 if n > 31 else math.nan)
 
 
-def _worlds(defaults: dict, env: str | None) -> dict:
-    if env is None:
-        return dict(defaults)
-    registry.env_entry(env)
-    if env not in defaults:
-        raise registry.UnknownName(
-            f"env {env!r} is not part of this experiment; choose from {', '.join(defaults)}"
-        )
-    return {env: defaults[env]}
-
-
-def _options(world: str, algo: str, options: dict, learner_backend: str | None) -> dict:
-    tabular = registry.ALGOS[algo].family == "tabular"
-    defaults = {k: v for k, v in WORLD_OPTIONS.get(world, {}).items() if tabular or k != "backend"}
-    options = {**defaults, **options}
-    if learner_backend and tabular:
-        options["backend"] = learner_backend
-    if options.get("backend") == "python":
-        del options["backend"]  # the default: the same run id as without the option
-    return options
-
-
-def specs_for(
-    experiment: str,
-    seeds: int = 10,
-    steps: int | None = None,
-    env: str | None = None,
-    algos: Sequence[str] | None = None,
-    options: dict | None = None,
-    learner_backend: str | None = None,
-) -> list[RunSpec]:
-    """The runs of `experiment` ("paper" or "compare")."""
-    if experiment not in EXPERIMENTS:
-        raise registry.UnknownName(f"unknown experiment {experiment!r}; choose from {EXPERIMENTS}")
-    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
-        raise ValueError(f"seeds must be a positive integer, got {seeds!r}")
-    worlds = _worlds(PAPER if experiment == "paper" else COMPARE, env)
-    if algos is None:
-        algos = ["cql"] if experiment == "paper" else list(registry.ALGOS)
-    for algo in algos:
-        registry.algo_entry(algo)
-    options = options or {}
-    return [
-        RunSpec(world, algo, seed, steps or budget, _options(world, algo, options, learner_backend))
-        for world, budget in worlds.items()
-        for algo in algos
-        for seed in range(seeds)
-    ]
-
-
-def run_experiment(
-    experiment: str,
-    out: str | Path,
-    seeds: int = 10,
-    steps: int | None = None,
-    env: str | None = None,
-    algos: Sequence[str] | None = None,
-    options: dict | None = None,
-    backend: str = "local",
-    workers: int | None = None,
-    learner_backend: str | None = None,
-    progress=None,
-    plot: bool = True,
-    **backend_options,
-) -> dict:
-    """Run (or resume) `experiment` into `out`; tables and figures of everything in `out`."""
-    specs = specs_for(experiment, seeds, steps, env, algos, options, learner_backend)
-    summaries = execute(
-        specs, out, backend=backend, workers=workers, progress=progress, **backend_options
-    )
-    out = Path(out)
-    groups = group_runs(out)
-    tables = {world: compare_table(rows) for world, rows in groups.items()}
-    text = f"# {experiment}\n\n" + "\n\n".join(
-        f"## {world}\n\n{table}" for world, table in tables.items()
-    )
-    (out / f"{experiment}.md").write_text(text + "\n")
-    figures = []
-    if plot:
-        from cql_agents import plots
-
-        figures = plots.plot(out)
-    return {"summaries": summaries, "tables": tables, "figures": figures, "specs": specs}
-
-
-# ---------------------------------------------------------------------- aggregation
-def find_runs(out: str | Path) -> list[tuple[Path, dict]]:
+def find_runs(out: str | Path) -> Runs:
     """(run dir, summary) of every finished run directly under `out`, sorted by run id."""
     out = Path(out)
     found = []
     for child in sorted(out.iterdir()) if out.is_dir() else []:
         if child.is_dir():
             summary = read_summary(child)
-            if summary and "spec" in summary:
+            if summary is not None:
                 found.append((child, summary))
     return found
 
 
-def group_runs(out: str | Path) -> dict[str, dict[tuple[str, int], list[tuple[Path, dict]]]]:
+def group_runs(out: str | Path) -> dict[str, dict[tuple[str, int], Runs]]:
     """``{env: {(algo, steps): [(run dir, summary), ...]}}`` in registry order."""
     groups: dict[str, dict] = defaultdict(lambda: defaultdict(list))
     for run_dir, summary in find_runs(out):
-        groups[summary["env"]][(summary["algo"], summary["steps"])].append((run_dir, summary))
+        groups[summary.env][(summary.algo, summary.steps)].append((run_dir, summary))
     algo_order = list(registry.ALGOS)
     env_order = list(registry.ENVS)
     ordered = {}
@@ -185,7 +84,7 @@ def curves(
 
     Each run's ``metrics.csv`` is read once for all `columns`.
     """
-    tables = [read_metrics(Path(d) / "metrics.csv") for d in run_dirs]
+    tables = [read_metrics(Path(d) / METRICS) for d in run_dirs]
     tables = [t for t in tables if t]
     if not tables:
         empty = np.array([])
@@ -207,13 +106,13 @@ def _fmt_steps(value: float, checked_final: bool) -> str:
     return f"≤ {value:,.0f}" if checked_final else f"{value:,.0f}"
 
 
-def coordination_cell(summaries: Sequence[dict]) -> str:
+def coordination_cell(summaries: Sequence[RunSummary]) -> str:
     """Median and worst seed of steps to coordination, or "never within budget"."""
     values = [
-        math.inf if s["steps_to_coordination"] is None else float(s["steps_to_coordination"])
+        math.inf if s.steps_to_coordination is None else float(s.steps_to_coordination)
         for s in summaries
     ]
-    final = any(s.get("coordination_checked") == "final" for s in summaries)
+    final = any(s.coordination_checked == "final" for s in summaries)
     median, worst = float(np.median(values)), max(values)
     never = sum(math.isinf(v) for v in values)
     if never == len(values):
@@ -235,11 +134,12 @@ def stays_coordinated(rows: Sequence[dict], success: float = STEADY_SUCCESS) -> 
     return None
 
 
-def table_row(algo: str, steps: int, runs: Sequence[tuple[Path, dict]]) -> dict:
+def table_row(algo: str, steps: int, runs: Runs) -> dict:
+    """The numbers of one table row over the seeds of (algo, budget)."""
     summaries = [s for _, s in runs]
-    final = [s["final_evaluation"] for s in summaries]
+    final = [s.final_evaluation for s in summaries]
     ratios = [f["return_ratio"] for f in final if f.get("return_ratio") is not None]
-    metrics = [read_metrics(Path(d) / "metrics.csv") for d, _ in runs]
+    metrics = [read_metrics(Path(d) / METRICS) for d, _ in runs]
     ends = [t[-1]["coordination_probability"] for t in metrics if t]
     steady = [stays_coordinated(t) for t in metrics]
     row = {
@@ -253,17 +153,17 @@ def table_row(algo: str, steps: int, runs: Sequence[tuple[Path, dict]]) -> dict:
         "final_coordination_probability": float(np.nanmean(ends)) if ends else math.nan,
         "stays_coordinated": sum(v is True for v in steady),
         "coordinated_seeds": sum(v is not None for v in steady),
-        "wall_time": float(np.mean([s["wall_time"] for s in summaries])),
-        "steps_per_second": float(np.mean([s["steps_per_second"] for s in summaries])),
+        "wall_time": float(np.mean([s.wall_time for s in summaries])),
+        "steps_per_second": float(np.mean([s.steps_per_second for s in summaries])),
     }
-    if all(s.get("references") for s in summaries):
+    if all(s.references for s in summaries):
         shares = [f["reference_ratio"] for f in final]
-        reached = [s["steps_to_reference"] or math.inf for s in summaries]
+        reached = [s.steps_to_reference or math.inf for s in summaries]
         row["reference_ratio"] = float(np.mean(shares))
         row["at_reference"] = sum(r >= REFERENCE_SHARE for r in shares)
         row["steps_to_reference"] = float(np.median(reached))  # inf: most seeds never
         row["reached_reference"] = sum(not math.isinf(r) for r in reached)
-        refs = summaries[0]["references"]["final"]
+        refs = summaries[0].references["final"]
         row["qmdp_ratio"] = (
             refs["qmdp"]["mean_discounted_return"] / refs["q_mls"]["mean_discounted_return"]
         )
@@ -283,7 +183,7 @@ REFERENCE_HEADER = (
 )
 
 
-def compare_table(groups: dict[tuple[str, int], list[tuple[Path, dict]]]) -> str:
+def compare_table(groups: dict[tuple[str, int], Runs]) -> str:
     """A markdown table, one row per (algo, budget); under sensor noise a second table against
     the reference planners (Q*-MLS, QMDP) evaluated on the same episodes."""
     lines, reference_lines = [HEADER], []
