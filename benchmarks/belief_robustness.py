@@ -21,8 +21,9 @@ import time
 
 import numpy as np
 
-from cql_agents.bench.backends import execute
-from cql_agents.bench.runs import REFERENCE_SHARE, RunSpec
+from topo_nav.evaluation import REFERENCE_SHARE
+from topo_nav.spec import RunSpec
+from topo_nav.sweep import execute
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--noise", default="0,0.05,0.1,0.2,0.3")
@@ -58,7 +59,7 @@ specs = [
     for seed in range(args.seeds)
 ]
 tick = time.perf_counter()
-summaries = execute(specs, args.out, workers=args.workers)
+summaries = [s.to_dict() for s in execute(specs, args.out, workers=args.workers)]
 print(f"{len(specs)} runs ({steps:,} steps each) in {time.perf_counter() - tick:,.0f} s\n")
 
 results: dict[str, list[float]] = {name: [] for name in ("Q*-MLS", "QMDP", *algos)}
