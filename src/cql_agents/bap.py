@@ -79,15 +79,9 @@ def biased_play(
     is epsilon-optimal, every robot's sample has none, so all robots with equal tables take this
     branch and play parts of one joint action.
 
-    The K-sample is `sample_without_replacement` inlined (the same draws in the same order).
     """
     threshold = max(row) - epsilon
-    length = len(history)
-    positions = list(range(length))
-    for i in range(k):
-        j = i + int(uniform() * (length - i))
-        positions[i], positions[j] = positions[j], positions[i]
-    del positions[k:]
+    positions = sample_without_replacement(len(history), k, uniform)
     sample = [history[p] for p in positions]
     # (ii) some sampled joint action is epsilon-optimal; take the most recent one
     recent, recent_position = -1, -1

@@ -206,17 +206,15 @@ class CoordinatedQLearner(TabularLearner):
                 self._global_min, self._at_global_min = 0, 0
             self._at_global_min += added * self.width
 
-    def act(self, s: int, allowed: list[int] | None = None, explore: bool = True) -> int:
-        # `TabularLearner.act` with `_exploit` inlined (the hot path; the same draws)
-        if allowed is None:
-            allowed = range(self.num_own)
-        if explore and self.stream() < self.explore(self.n_s[s]):
-            self.explored = True
-            return self._boltzmann(s, allowed)
-        self.explored = False
+    def _exploit(self, s: int, allowed, explore: bool) -> int:
+        """Biased adaptive play on the state's history; with fewer than `k` entries, act as in
+        exploration while learning, greedily when predicting."""
         history = self.history[s]
         if len(history) < self.k:
-            return self._exploit(s, allowed, explore)
+            if explore:
+                self.explored = True
+                return self._boltzmann(s, allowed)
+            return self._greedy(self.own_values(s), allowed)
         eps = self.epsilon
         n = min(self.n_sa[s]) if eps.scope == "state" else self._global_min
         return biased_play(
@@ -233,14 +231,6 @@ class CoordinatedQLearner(TabularLearner):
             respond=explore,
         )
 
-    def _exploit(self, s: int, allowed, explore: bool) -> int:
-        """Too little history in `s` to play BAP (`act` plays BAP otherwise): act as in
-        exploration while learning, greedily when predicting."""
-        if explore:
-            self.explored = True
-            return self._boltzmann(s, allowed)
-        return self._greedy(self.own_values(s), allowed)
-
     def observe(self, s: int, joint: int, reward: float, s2: int, terminated: bool) -> None:
         if self.epsilon.scope == "global" and self.n_sa[s][joint] == self._global_min:
             self._at_global_min -= 1
@@ -250,17 +240,8 @@ class CoordinatedQLearner(TabularLearner):
                 flat[s * self.width + joint] += 1
                 self._global_min = min(flat)
                 self._at_global_min = flat.count(self._global_min)
-        # `TabularLearner.observe` inlined (joint table: the column is the joint action)
-        counts = self.n_sa[s]
-        counts[joint] += 1
-        self.n_s[s] += 1
-        row = self.q[s]
-        target = reward if terminated else reward + self.gamma * max(self.q[s2])
-        delta = target - row[joint]
-        row[joint] += self._rate(counts[joint], delta) * delta
+        super().observe(s, joint, reward, s2, terminated)
         self.history[s].append(joint)
-        if self.replay:
-            self._replay(s, joint, reward, s2, terminated)
 
     def tables(self) -> dict[str, np.ndarray]:
         out = super().tables()

@@ -223,12 +223,7 @@ class TabularTeam:
             obs = observations.get(agent, _ABSENT)
             if obs is _ABSENT:
                 continue
-            # inlined `_allowed` for the common case of no mask (the hot path of `learn`)
-            info = infos.get(agent) if infos else None
-            if isinstance(obs, dict) or (info and "action_mask" in info):
-                allowed = self._allowed(agent, observations, infos)
-            else:
-                allowed = None
+            allowed = self._allowed(agent, observations, infos)
             actions[agent] = learner.act(key, allowed, explore) + start
         return actions
 
