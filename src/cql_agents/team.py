@@ -13,12 +13,19 @@ import sys
 import time
 import zipfile
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cql_agents.adapters import EnvAdapter, as_parallel
+from cql_agents.config import (
+    CQLConfig,
+    DistributedQConfig,
+    HystereticConfig,
+    TabularConfig,
+)
 from cql_agents.learners import (
     CentralQLearner,
     CoordinatedQLearner,
@@ -29,12 +36,9 @@ from cql_agents.learners import (
     TabularLearner,
 )
 from cql_agents.metrics import IntervalStats, Logger, optimal_action_mask
-from cql_agents.replay import check_count
-from cql_agents.schedules import Epsilon, PowerDecay, StepSize
 from cql_agents.streams import UniformStream
 
 BACKENDS = ("python", "numba")
-TIE_BREAKS = ("value", "uniform")
 _ABSENT = object()  # marks an agent without an observation
 
 
@@ -65,6 +69,7 @@ class TabularTeam:
     """
 
     learner_class: type[TabularLearner] = TabularLearner
+    config_class: type[TabularConfig] = TabularConfig
     central = False
     default_state_key = "observation"
     saved_before: dict[str, Any] = {"replay": 0}  # `load`: values of options added later
@@ -89,48 +94,35 @@ class TabularTeam:
         state_key: str | None = None,
         state_fn: Callable | None = None,
         backend: str = "python",
+        **algorithm_options: Any,
     ) -> None:
         state_key = self.default_state_key if state_key is None else state_key
         self.adapter = EnvAdapter(env, state_fn, state_key)
         self.env = self.adapter.env
         model = self.adapter.model
-        gamma = (model.gamma if model is not None else 0.95) if gamma is None else gamma
-        if not isinstance(gamma, int | float) or not 0 < gamma <= 1:
-            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
-        if not isinstance(q_init, int | float) or not np.isfinite(q_init):
-            raise ValueError(f"q_init must be a finite number, got {q_init!r}")
+        if gamma is None:
+            gamma = model.gamma if model is not None else 0.95
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if backend == "numba":
             import cql_agents.fast  # noqa: F401  (says how to install numba when it is missing)
-        self.hyperparameters: dict[str, Any] = {
-            "seed": seed,
-            "gamma": float(gamma),
-            "q_init": float(q_init),
-            "omega": omega,
-            "alpha": alpha,
-            "explore_start": explore_start,
-            "explore_scale": explore_scale,
-            "explore_power": explore_power,
-            "temperature_start": temperature_start,
-            "temperature_scale": temperature_scale,
-            "temperature_power": temperature_power,
-            "replay": check_count("replay", replay, 0),
-            "buffer_size": check_count("buffer_size", buffer_size, 1),
-            "state_key": state_key,
-            **self._extra_hyperparameters(),
-        }
-        self.step_size = StepSize(omega, alpha)
-        self.explore = PowerDecay(explore_start, explore_scale, explore_power, "explore")
-        if explore_start > 1:
-            raise ValueError(f"explore_start is a probability, must be <= 1, got {explore_start}")
-        if isinstance(temperature_start, int | float) and temperature_start <= 0:
-            raise ValueError(
-                f"temperature_start must be > 0 (a Boltzmann temperature), got {temperature_start!r}"
-            )
-        self.temperature = PowerDecay(
-            temperature_start, temperature_scale, temperature_power, "temperature"
+        self.config = self.config_class(
+            gamma=gamma,
+            q_init=q_init,
+            omega=omega,
+            alpha=alpha,
+            explore_start=explore_start,
+            explore_scale=explore_scale,
+            explore_power=explore_power,
+            temperature_start=temperature_start,
+            temperature_scale=temperature_scale,
+            temperature_power=temperature_power,
+            replay=replay,
+            buffer_size=buffer_size,
+            state_key=state_key,
+            **algorithm_options,
         )
+        self.step_size, self.explore, self.temperature = self.config.schedules()
         self.backend = backend
         self.seed = seed
         seeds = np.random.SeedSequence(seed).spawn(1 + 2 * len(self.adapter.agents))
@@ -149,26 +141,26 @@ class TabularTeam:
         self._last_keys: list[int | None] | None = None
         self._env_needs_reset = True
 
-    def _extra_hyperparameters(self) -> dict[str, Any]:
-        return {}
-
-    def _learner_kwargs(self) -> dict[str, Any]:
-        return {}
+    @property
+    def hyperparameters(self) -> dict[str, Any]:
+        """The seed and the config's fields (what `save` writes and `load` passes back)."""
+        return {"seed": self.seed, **asdict(self.config)}
 
     def _make_learner(self, k: int, rng: np.random.Generator) -> TabularLearner:
+        config = self.config
         return self.learner_class(
             k,
             self.adapter.action_counts,
             self.adapter.num_states(k) or 0,
             rng,
-            self.hyperparameters["gamma"],
-            self.hyperparameters["q_init"],
+            config.gamma,
+            config.q_init,
             self.step_size,
             self.explore,
             self.temperature,
-            replay=self.hyperparameters["replay"],
-            buffer_size=self.hyperparameters["buffer_size"],
-            **self._learner_kwargs(),
+            replay=config.replay,
+            buffer_size=config.buffer_size,
+            **config.learner_kwargs(),
         )
 
     # ------------------------------------------------------------------ acting
@@ -542,6 +534,7 @@ class CQL(TabularTeam):
     """
 
     learner_class = CoordinatedQLearner
+    config_class = CQLConfig
     saved_before = {"replay": 0, "tie_break": "uniform"}
 
     def __init__(
@@ -556,34 +549,24 @@ class CQL(TabularTeam):
         tie_break: str = "value",
         **kwargs,
     ) -> None:
-        if tie_break not in TIE_BREAKS:
-            raise ValueError(f"tie_break must be one of {TIE_BREAKS}, got {tie_break!r}")
         n = len(as_parallel(env).possible_agents)
-        if not isinstance(k, int) or k < 1:
-            raise ValueError(f"k (the K-sample size) must be an integer >= 1, got {k!r}")
-        m = k * (n + 2) if m is None else m
-        if not isinstance(m, int) or m < k * (n + 2):
-            raise ValueError(
-                f"m (history length) must be an integer >= k(N+2) = {k * (n + 2)} "
-                f"for k={k}, N={n} (Theorem 1), got {m!r}"
-            )
-        epsilon = Epsilon(epsilon_c, epsilon_p, epsilon_scope)
-        self._cql = {"k": k, "m": m, "epsilon": epsilon, "tie_break": tie_break}
-        self._cql_hyper = {
-            "k": k,
-            "m": m,
-            "epsilon_c": epsilon_c,
-            "epsilon_p": epsilon_p,
-            "epsilon_scope": epsilon_scope,
-            "tie_break": tie_break,
-        }
-        super().__init__(env, **kwargs)
-
-    def _extra_hyperparameters(self) -> dict[str, Any]:
-        return dict(self._cql_hyper)
-
-    def _learner_kwargs(self) -> dict[str, Any]:
-        return dict(self._cql)
+        if isinstance(k, int) and not isinstance(k, bool):
+            m = k * (n + 2) if m is None else m
+            if isinstance(m, int) and m < k * (n + 2):
+                raise ValueError(
+                    f"m (history length) must be an integer >= k(N+2) = {k * (n + 2)} "
+                    f"for k={k}, N={n} (Theorem 1), got {m!r}"
+                )
+        super().__init__(
+            env,
+            k=k,
+            m=m,
+            epsilon_c=epsilon_c,
+            epsilon_p=epsilon_p,
+            epsilon_scope=epsilon_scope,
+            tie_break=tie_break,
+            **kwargs,
+        )
 
 
 class JointActionQ(TabularTeam):
@@ -597,6 +580,7 @@ class CentralQ(TabularTeam):
 
     learner_class = CentralQLearner
     central = True
+    default_state_key = "joint_observation"
 
 
 class IndependentQ(TabularTeam):
@@ -612,11 +596,10 @@ class DistributedQ(TabularTeam):
     """
 
     learner_class = DistributedQLearner
+    config_class = DistributedQConfig
 
     def __init__(self, env: Any, *, replay: int = 0, **kwargs) -> None:
-        if check_count("replay", replay, 0) != 0:
-            raise ValueError(f"replay must be 0 for DistributedQ (a max update), got {replay!r}")
-        super().__init__(env, replay=0, **kwargs)
+        super().__init__(env, replay=replay, **kwargs)
 
 
 class HystereticQ(TabularTeam):
@@ -626,16 +609,10 @@ class HystereticQ(TabularTeam):
     """
 
     learner_class = HystereticQLearner
+    config_class = HystereticConfig
 
     def __init__(self, env: Any, *, beta: float = 0.01, alpha: float | None = 0.1, **kwargs):
-        self._beta = beta
-        super().__init__(env, alpha=alpha, **kwargs)
-
-    def _extra_hyperparameters(self) -> dict[str, Any]:
-        return {"beta": self._beta}
-
-    def _learner_kwargs(self) -> dict[str, Any]:
-        return {"beta": self._beta}
+        super().__init__(env, alpha=alpha, beta=beta, **kwargs)
 
 
 ALGORITHMS: dict[str, type[TabularTeam]] = {

@@ -1,0 +1,141 @@
+"""Hyperparameters of the tabular learners: one frozen, validated dataclass per algorithm family.
+
+`TabularTeam` builds its config from its keyword arguments (the flat, typed constructor users
+call), validates it here, and saves ``asdict(config)`` with a model; the schedule objects the
+learners use come from it (`schedules`). What each value means: `docs/algorithm.md`.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Any
+
+from cql_agents.adapters import STATE_KEYS
+from cql_agents.replay import check_count
+from cql_agents.schedules import Epsilon, PowerDecay, StepSize
+
+TIE_BREAKS = ("value", "uniform")
+
+
+def _real(name: str, value: Any) -> float:
+    if not isinstance(value, numbers.Real) or isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class TabularConfig:
+    """What every tabular learner takes (see `TabularTeam` for each field)."""
+
+    gamma: float = 0.95
+    q_init: float = 6.0
+    omega: float = 0.51
+    alpha: float | None = None
+    explore_start: float = 0.5
+    explore_scale: float = 100.0
+    explore_power: float = 0.5
+    temperature_start: float = 5.0
+    temperature_scale: float = 10.0
+    temperature_power: float = 0.0
+    replay: int = 4
+    buffer_size: int = 1_000_000
+    state_key: str = "observation"
+
+    def __post_init__(self) -> None:
+        gamma = self.gamma
+        if not isinstance(gamma, numbers.Real) or isinstance(gamma, bool) or not 0 < gamma <= 1:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+        _real("q_init", self.q_init)
+        if _real("explore_start", self.explore_start) > 1:
+            raise ValueError(
+                f"explore_start is a probability, must be <= 1, got {self.explore_start}"
+            )
+        if _real("temperature_start", self.temperature_start) <= 0:
+            raise ValueError(
+                "temperature_start must be > 0 (a Boltzmann temperature), got "
+                f"{self.temperature_start!r}"
+            )
+        check_count("replay", self.replay, 0)
+        check_count("buffer_size", self.buffer_size, 1)
+        if self.state_key not in STATE_KEYS:
+            raise ValueError(f"state_key must be one of {STATE_KEYS}, got {self.state_key!r}")
+        self.schedules()  # the schedule objects check their own parameters
+
+    def schedules(self) -> tuple[StepSize, PowerDecay, PowerDecay]:
+        """(step size, exploration probability, Boltzmann temperature) as functions of counts."""
+        return (
+            StepSize(self.omega, self.alpha),
+            PowerDecay(self.explore_start, self.explore_scale, self.explore_power, "explore"),
+            PowerDecay(
+                self.temperature_start,
+                self.temperature_scale,
+                self.temperature_power,
+                "temperature",
+            ),
+        )
+
+    def learner_kwargs(self) -> dict[str, Any]:
+        """The family's own arguments of its learner class."""
+        return {}
+
+
+@dataclass(frozen=True)
+class CQLConfig(TabularConfig):
+    """Coordinated Q-learning: BAP's sample size `k`, history length `m`, the epsilon-optimal
+    tolerance ``epsilon_c * N^-epsilon_p`` over `epsilon_scope`, the best response's `tie_break`.
+    `m` must be given (`CQL` fills in ``k (N + 2)``, the smallest that Theorem 1 allows)."""
+
+    k: int = 3
+    m: int = 12
+    epsilon_c: float = 0.05
+    epsilon_p: float = 0.4
+    epsilon_scope: str = "state"
+    tie_break: str = "value"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1:
+            raise ValueError(f"k (the K-sample size) must be an integer >= 1, got {self.k!r}")
+        if isinstance(self.m, bool) or not isinstance(self.m, int) or self.m < self.k:
+            raise ValueError(f"m (history length) must be an integer >= k, got {self.m!r}")
+        if self.tie_break not in TIE_BREAKS:
+            raise ValueError(f"tie_break must be one of {TIE_BREAKS}, got {self.tie_break!r}")
+        self.epsilon()
+
+    def epsilon(self) -> Epsilon:
+        return Epsilon(self.epsilon_c, self.epsilon_p, self.epsilon_scope)
+
+    def learner_kwargs(self) -> dict[str, Any]:
+        return {"k": self.k, "m": self.m, "epsilon": self.epsilon(), "tie_break": self.tie_break}
+
+
+@dataclass(frozen=True)
+class DistributedQConfig(TabularConfig):
+    """Distributed Q-learning: no replay (its update is a max, not eq. 5 with a step size)."""
+
+    replay: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.replay != 0:
+            raise ValueError(
+                f"replay must be 0 for DistributedQ (a max update), got {self.replay!r}"
+            )
+
+
+@dataclass(frozen=True)
+class HystereticConfig(TabularConfig):
+    """Hysteretic Q-learning: a constant step `alpha` up, `beta` down."""
+
+    alpha: float | None = 0.1
+    beta: float = 0.01
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0 <= _real("beta", self.beta) <= 1:
+            raise ValueError(f"beta must be in [0, 1], got {self.beta!r}")
+
+    def learner_kwargs(self) -> dict[str, Any]:
+        return {"beta": self.beta}
