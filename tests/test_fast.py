@@ -186,11 +186,12 @@ def test_env_without_exact_model_is_refused():
 
 
 def test_wrapped_world_is_refused():
-    from topo_nav_env.wrappers import BeliefStateWrapper
+    """A wrapper may change observations or randomness: only the belief wrapper is simulated
+    (tests/test_fast_belief.py)."""
+    from pettingzoo.utils import BaseParallelWrapper
 
-    env = BeliefStateWrapper(WORLDS["grid2"](), sensor_noise=0.1, seed=0)
-    model = CQL(env, seed=0, backend="numba")
-    with pytest.raises(ValueError, match="exact tabular model"):
+    model = CQL(BaseParallelWrapper(WORLDS["grid2"]()), seed=0, backend="numba")
+    with pytest.raises(ValueError, match="exact tabular model.*wraps or replaces a TeamNavEnv"):
         model.learn(10)
 
 

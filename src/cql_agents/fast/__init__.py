@@ -1,10 +1,13 @@
 """The compiled backend (``backend="numba"``): the whole `learn` loop in numba nopython kernels.
 
 Needs the ``[fast]`` extra (``pip install "topo-nav[fast]"``) and an env with an exact tabular
-model (a topo_nav world: ``env.model`` and ``env.joint_state``). For the same seed it reproduces
-the Python backend exactly: tables, counters, histories, random-stream states and logger rows
-(all but ``wall_time``/``steps_per_second``), for CQL and every tabular baseline; a model can
-move between the backends at any step. See `cql_agents.fast.state` for how.
+model: a topo_nav world (``env.model`` and ``env.joint_state``), or the belief wrapper around one
+(``BeliefStateWrapper(world, output="mls")`` with ``filter_noise == sensor_noise``: the sensor
+and the exact Bayes filter run compiled too). For the same seed it reproduces the Python backend
+exactly: tables, counters, histories, random-stream states (the env's and the sensor's too), the
+belief and logger rows (all but ``wall_time``/``steps_per_second``), for CQL and every tabular
+baseline; a model can move between the backends at any step. `evaluate_compiled` runs
+Monte-Carlo episodes of a team's `predict` policy the same way. See `cql_agents.fast.state`.
 """
 
 from __future__ import annotations
@@ -17,6 +20,6 @@ except ImportError as error:  # pragma: no cover - exercised by monkeypatching i
         '(or pip install numba); backend="python" works without it'
     ) from error
 
-from cql_agents.fast.state import learn_compiled
+from cql_agents.fast.state import evaluate_compiled, learn_compiled
 
-__all__ = ["learn_compiled"]
+__all__ = ["evaluate_compiled", "learn_compiled"]

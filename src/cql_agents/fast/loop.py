@@ -2,8 +2,9 @@
 
 `run` advances the env and every robot by up to `n_steps` learning steps and stops early at a
 logging boundary when asked to (so a Python callback can run between chunks). It mirrors, draw
-for draw and float operation for float operation, `TeamNavEnv.step`/`reset`, the learners of
-`cql_agents.learners`, `cql_agents.bap` and the counters of `TabularTeam.learn`:
+for draw and float operation for float operation, `TeamNavEnv.step`/`reset` (and the belief
+wrapper's `step`/`reset`), the learners of `cql_agents.learners`, `cql_agents.bap` and the
+counters of `TabularTeam.learn`:
 
 - the learners' state is one record per joint state ``s`` (see `state.state_records`), every
   robot's row side by side, so the decisions and updates at ``s`` touch a few adjacent cache
@@ -34,6 +35,15 @@ for draw and float operation for float operation, `TeamNavEnv.step`/`reset`, the
 - `_decide`, `_biased_play` and `_learn` are inlined by numba itself (``inline="always"``, at
   the Numba IR level, before LLVM): measured on the maze, CQL +30% CPU steps/s, IndependentQ
   +50%, CentralQ +60%, compiling ~1 s longer;
+- with ``iparams[I_BELIEF]``, `BeliefStateWrapper`'s sensor and exact filter run after every env
+  step and reset (`_belief_step`, `_belief_reset`): the sensor's own Generator and 1024-draw
+  buffer, the factored filter's per-robot blocks with the products added in the wrapper's
+  order, the joint (sparse) fallback on preallocated support arrays (entries merged in input
+  order through a state-indexed slot table, then sorted), and an error flag where the wrapper
+  would restart a belief of zero likelihood. The learners key on the most likely state
+  (``key``), the env and the optimal-action counter on the true state (``s``); on a bare world
+  ``key`` is ``s`` and no belief code runs (measured: no loss on the bare maze);
+- `evaluate` runs Monte-Carlo episodes of `predict` (`_decide` with ``explore=False``);
 - every function is compiled with ``_nrt=False``: no reference counting in the loop (it was a
   third of the run time), so nothing here allocates; the caller passes the scratch arrays.
 """
@@ -53,13 +63,14 @@ CQL, JOINT_ACTION_Q, CENTRAL_Q, INDEPENDENT_Q, DISTRIBUTED_Q, HYSTERETIC_Q = ran
 # fparams
 F_GAMMA, F_EXP_START, F_EXP_SCALE, F_EXP_POWER = 0, 1, 2, 3
 F_TEMP_START, F_TEMP_SCALE, F_TEMP_POWER = 4, 5, 6
-F_OMEGA, F_ALPHA, F_BETA, F_EPS_C, F_EPS_P = 7, 8, 9, 10, 11
-NUM_FPARAMS = 12
+F_OMEGA, F_ALPHA, F_BETA, F_EPS_C, F_EPS_P, F_NOISE = 7, 8, 9, 10, 11, 12
+NUM_FPARAMS = 13
 # iparams
 I_ALGO, I_K, I_M, I_EPS_GLOBAL, I_CONST_ALPHA, I_NEUMAIER, I_HAS_OPTIMAL = 0, 1, 2, 3, 4, 5, 6
 I_MAX_CYCLES, I_STOP_AT_LOG, I_LOG_INTERVAL, I_JOINT = 7, 8, 9, 10
 I_BLOCK, I_ENV_BLOCK, I_SPECULATE, I_REPLAY, I_TIE_VALUE = 11, 12, 13, 14, 15
-NUM_IPARAMS = 16
+I_BELIEF, I_FACTORED, I_SENSOR_BLOCK = 16, 17, 18
+NUM_IPARAMS = 19
 # iparams[I_SPECULATE]: which next states' records to request before the joint action is known
 SPECULATE_NONE, SPECULATE_LAST, SPECULATE_ALL = 0, 1, 2
 # env integer state
@@ -70,6 +81,24 @@ A_TOTAL_EPISODES, A_TIMESTEPS = 6, 7
 NUM_ACC = 8
 G_RETURNS, G_EPISODE_RETURN, G_CUMULATIVE = 0, 1, 2
 NUM_FACC = 3
+# the belief wrapper: its constant tables (`state.BELIEF_TABLES`, the names of
+# `BeliefStateWrapper.filter_tables`, then the model's next states and probabilities) ...
+(
+    T_BLOCKS, T_BLOCK_PTR, T_BLOCK_READING, T_BLOCK_ROW, T_BLOCK_BASE, T_ALLOWED,
+    T_ALLOWED_COUNT, T_LIKELIHOOD, T_NEAR_TERMINAL, T_MARGINALS, T_NEIGHBOURS,
+    T_NEIGHBOUR_COUNT, T_TERMINAL, T_INITIAL_STATES, T_INITIAL_PROBS, T_POSE_STRIDES,
+    T_POSE_COUNTS, T_ACTION_STRIDES, T_ACTION_COUNTS, T_NEXT_STATES, T_NEXT_PROBS,
+) = range(21)  # fmt: skip
+# ... its state and scratch arrays (`state.belief_state`): the sensor's uniform buffer, the
+# integers below, factored values (N, depth) and totals, readings (2, N: current, new), the
+# joint support's states and probabilities, and scratch
+(
+    S_BUFFER, S_INTS, S_VALS, S_SUMS, S_READINGS, S_STATES, S_PROBS, S_POST, S_ROWS,
+    S_DIGITS, S_ENTRY_STATES, S_ENTRY_WEIGHTS, S_SLOT,
+) = range(13)  # fmt: skip
+# ... and its integers: sensor buffer read / held, joint mode, support size, MLS, error flag
+B_POS, B_LEN, B_JOINT, B_COUNT, B_MLS, B_ERROR = 0, 1, 2, 3, 4, 5
+NUM_BINTS = 6
 # bits of an outcome's flags (see state.env_tables)
 F_COLLISION, F_TERMINAL = 1, 2
 WEYL, WEYL_MASK = 2654435769, (1 << 32) - 1  # cql_agents.replay's slot sequence
@@ -136,6 +165,22 @@ def _env_uniform(env_rng, env_buf, ienv, env_block):
         i = 0
     ienv[E_POS] = i + 1
     return env_buf[i]
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _env_step(s, joint, num_joint, head, outcomes, rewards, env_rng, env_buf, ienv, env_block):
+    """`TeamNavEnv.step`'s outcome of `joint` in `s`: (next state, flags, reward)."""
+    head_cdf, head_next, head_reward, head_flags = head
+    row = s * num_joint + joint
+    u = _env_uniform(env_rng, env_buf, ienv, env_block)
+    if u < head_cdf[row]:  # the first outcome (the likeliest on the topo_nav worlds)
+        return np.int64(head_next[row]), head_flags[row], rewards[head_reward[row]]
+    # bisect_right: the first outcome whose cdf exceeds u (the last kept one's is 1.0)
+    cdf, nxt, ridx, flags = outcomes
+    o = 1
+    while cdf[row, o] <= u:
+        o += 1
+    return np.int64(nxt[row, o]), flags[row, o], rewards[ridx[row, o]]
 
 
 @njit(cache=True, _nrt=False)
@@ -237,9 +282,11 @@ def _boltzmann(vals, n, tau, neumaier, r, sbuf, spos, weights):
 @njit(cache=True, _nrt=False, inline="always")
 def _biased_play(
     q, r, s, eps, hist, k, m, own, rest, stride, n_own, width, by_value,
-    sbuf, spos, positions, sample, best,
+    sbuf, spos, positions, sample, best, respond,
 ):  # fmt: skip
-    """`cql_agents.bap.biased_play` on robot r's row and history of state s."""
+    """`cql_agents.bap.biased_play` on robot r's row and history of state s (``respond=False``:
+    `predict`'s decision, the row's best joint action when the sample holds no eps-optimal
+    one)."""
     top = q[s, r, 0]
     for a in range(1, width):
         if q[s, r, a] > top:
@@ -272,6 +319,12 @@ def _biased_play(
                 break
         if agree:
             return own[r, recent]
+    if recent < 0 and not respond:  # `bap.greedy_joint`: the first best joint action's part
+        top_a = 0
+        for a in range(1, width):
+            if q[s, r, a] > q[s, r, top_a]:
+                top_a = a
+        return own[r, top_a]
     # best response
     top_score, count = -1, 0
     for b in range(n_own):
@@ -400,10 +453,12 @@ def _greedy_row(q, r, s, n, sbuf, spos, best):
 @njit(cache=True, _nrt=False, inline="always")
 def _decide(
     fparams, iparams, sched, r, s, q, n_sa, n_s, hist, policy, gmin, own, rest, stride,
-    num_own, width, sbuf, spos, vals, weights, positions, sample, best,
+    num_own, width, sbuf, spos, vals, weights, positions, sample, best, explore,
 ):  # fmt: skip
-    """`TabularLearner.act(s, None, explore=True)`: (own action or -1 if out of draws, explored).
+    """`TabularLearner.act(s, None, explore)`: (own action or -1 if out of draws, explored).
 
+    ``explore=False`` is `predict`'s decision: no exploration draw, and CQL's states with too
+    little history play greedily instead of exploring.
     (At most 30 arguments: CPython passes longer calls as ``*args``, which numba cannot inline.)
     """
     algo, k, m = iparams[I_ALGO], iparams[I_K], iparams[I_M]
@@ -415,17 +470,22 @@ def _decide(
     )
     t_start, t_scale, t_power = fparams[F_TEMP_START], fparams[F_TEMP_SCALE], fparams[F_TEMP_POWER]
     eps_c, eps_p = fparams[F_EPS_C], fparams[F_EPS_P]
-    u = _take(r, sbuf, spos)
-    if u < 0.0:
-        return -1, False
     visits = n_s[s, r]
-    if visits < sched.shape[1]:
-        boltz = u < sched[S_EXPLORE, visits]
-    else:
-        boltz = u < exp_start * (1.0 + visits / exp_scale) ** -exp_power
+    boltz = False
+    if explore:
+        u = _take(r, sbuf, spos)
+        if u < 0.0:
+            return -1, False
+        if visits < sched.shape[1]:
+            boltz = u < sched[S_EXPLORE, visits]
+        else:
+            boltz = u < exp_start * (1.0 + visits / exp_scale) ** -exp_power
     if not boltz:
         if algo == CQL:
             if hist[s, r, 1] < k:
+                if not explore:  # `CoordinatedQLearner._exploit` when predicting
+                    n = _own_values(q, r, s, algo, own, num_own, width, vals)
+                    return _greedy(vals, n, r, sbuf, spos, best), False
                 boltz = True
             else:
                 if eps_global:
@@ -442,6 +502,7 @@ def _decide(
                 action = _biased_play(
                     q, r, s, eps, hist, k, m, own, rest, stride[r], num_own[r],
                     width[r], iparams[I_TIE_VALUE] != 0, sbuf, spos, positions, sample, best,
+                    explore,
                 )  # fmt: skip
                 return action, False
         elif algo == JOINT_ACTION_Q:
@@ -474,11 +535,301 @@ def _refill(r, rng, sbuf, spos, saved, block):
     return 0
 
 
+# ---------------------------------------------------------------------- the belief wrapper
+# `BeliefStateWrapper`'s sensor and exact filter (`topo_nav_env.wrappers.belief`), repeated
+# operation for operation. Its constant tables `tab` are the wrapper's `filter_tables()` (in
+# `state.BELIEF_TABLES` order), its state `bel` the arrays of `state.belief_state`.
+
+
+@njit(cache=True, _nrt=False)
+def _sensor_uniform(rng, buf, ibel, block):
+    """The wrapper's next sensor uniform: its buffer refilled with ``rng.random(block)``."""
+    i = ibel[B_POS]
+    if i == ibel[B_LEN]:
+        for j in range(block):
+            buf[j] = rng.random()
+        ibel[B_LEN] = block
+        i = 0
+    ibel[B_POS] = i + 1
+    return buf[i]
+
+
+@njit(cache=True, _nrt=False)
+def _sense(state, noise, block, tab, rng, bel):
+    """`BeliefStateWrapper._sense` of joint state `state` into ``bel`` readings[1] (one uniform
+    per robot in robot order, none without noise)."""
+    neighbours, neighbour_count = tab[T_NEIGHBOURS], tab[T_NEIGHBOUR_COUNT]
+    pose_strides, pose_counts = tab[T_POSE_STRIDES], tab[T_POSE_COUNTS]
+    buf, ibel, readings = bel[S_BUFFER], bel[S_INTS], bel[S_READINGS]
+    for k in range(pose_strides.shape[0]):
+        pose = (state // pose_strides[k]) % pose_counts[k]
+        if noise != 0.0:
+            u = _sensor_uniform(rng, buf, ibel, block)
+            if u < noise:
+                n = neighbour_count[k, pose]
+                if n > 0:
+                    pose = neighbours[k, pose, min(int(u / noise * n), n - 1)]
+        readings[1, k] = pose
+
+
+@njit(cache=True, _nrt=False)
+def _joint_likelihood(state, tab, readings):
+    """``O(z | state)``: the robots' likelihoods multiplied in robot order (0 if any is 0)."""
+    allowed, allowed_count, likelihood = tab[T_ALLOWED], tab[T_ALLOWED_COUNT], tab[T_LIKELIHOOD]
+    pose_strides, pose_counts = tab[T_POSE_STRIDES], tab[T_POSE_COUNTS]
+    lik = 0.0
+    for k in range(pose_strides.shape[0]):
+        pose = (state // pose_strides[k]) % pose_counts[k]
+        r = readings[1, k]
+        value = 0.0
+        for i in range(allowed_count[k, r]):
+            if allowed[k, r, i] == pose:
+                value = likelihood[k, r, i]
+                break
+        lik = value if k == 0 else lik * value
+    return lik
+
+
+@njit(cache=True, _nrt=False)
+def _normalise_joint(count, tab, bel):
+    """`_set_joint`'s end: drop zero weights of the (ascending) support, divide by the total
+    added in order, the most likely state is the first largest weight."""
+    ibel, jstates, jprobs = bel[S_INTS], bel[S_STATES], bel[S_PROBS]
+    kept = 0
+    for i in range(count):
+        if jprobs[i] > 0:
+            jstates[kept], jprobs[kept] = jstates[i], jprobs[i]
+            kept += 1
+    total = jprobs[0]
+    for i in range(1, kept):
+        total = total + jprobs[i]
+    best = 0
+    for i in range(kept):
+        jprobs[i] = jprobs[i] / total
+        if jprobs[i] > jprobs[best]:
+            best = i
+    ibel[B_JOINT], ibel[B_COUNT], ibel[B_MLS] = 1, kept, jstates[best]
+
+
+@njit(cache=True, _nrt=False)
+def _merge_joint(m, tab, bel):
+    """`_merge` + `_normalise_joint` of the m weighted entries in ``bel`` (pstates, pw): each
+    state's weights added in entry order (from its first), the states sorted ascending."""
+    ibel, jstates, jprobs = bel[S_INTS], bel[S_STATES], bel[S_PROBS]
+    pstates, pw, slot = bel[S_ENTRY_STATES], bel[S_ENTRY_WEIGHTS], bel[S_SLOT]
+    nonzero = False
+    for i in range(m):
+        if pw[i] != 0.0:
+            nonzero = True
+            break
+    if not nonzero:  # the wrapper's zero-likelihood restart: impossible with the true noise
+        ibel[B_ERROR] = 1
+        return
+    count = 0
+    for i in range(m):
+        s = pstates[i]
+        at = slot[s]
+        if at < 0:
+            slot[s] = count
+            jstates[count], jprobs[count] = s, pw[i]
+            count += 1
+        else:
+            jprobs[at] = jprobs[at] + pw[i]
+    for i in range(count):
+        slot[jstates[i]] = -1
+    for i in range(1, count):  # insertion sort by state (distinct states)
+        s, w = jstates[i], jprobs[i]
+        j = i - 1
+        while j >= 0 and jstates[j] > s:
+            jstates[j + 1], jprobs[j + 1] = jstates[j], jprobs[j]
+            j -= 1
+        jstates[j + 1], jprobs[j + 1] = s, w
+    _normalise_joint(count, tab, bel)
+
+
+@njit(cache=True, _nrt=False)
+def _joint_step(joint, terminated, tab, bel):
+    """`BeliefStateWrapper._joint_step`: predict the sparse belief through the model's rows,
+    keep the positive weights agreeing with the termination flag, correct, merge."""
+    terminal, next_states, next_probs = tab[T_TERMINAL], tab[T_NEXT_STATES], tab[T_NEXT_PROBS]
+    ibel, readings = bel[S_INTS], bel[S_READINGS]
+    jstates, jprobs = bel[S_STATES], bel[S_PROBS]
+    pstates, pw = bel[S_ENTRY_STATES], bel[S_ENTRY_WEIGHTS]
+    m = 0
+    for i in range(ibel[B_COUNT]):
+        src, p = jstates[i], jprobs[i]
+        for o in range(next_states.shape[2]):
+            w = next_probs[src, joint, o] * p
+            s2 = next_states[src, joint, o]
+            if w > 0 and (terminal[s2] != 0) == terminated:
+                pstates[m] = s2
+                pw[m] = w * _joint_likelihood(s2, tab, readings)
+                m += 1
+    _merge_joint(m, tab, bel)
+
+
+@njit(cache=True, _nrt=False)
+def _finish_factored(terminated, conditioned, tab, bel):
+    """`BeliefStateWrapper._finish_factored` on the posterior in ``bel`` (vals, sums, readings
+    [0]): the termination conditioning (joint support when it removes mass) and the MLS."""
+    allowed, allowed_count = tab[T_ALLOWED], tab[T_ALLOWED_COUNT]
+    near_terminal, terminal = tab[T_NEAR_TERMINAL], tab[T_TERMINAL]
+    pose_strides = tab[T_POSE_STRIDES]
+    ibel, vals, sums, readings = bel[S_INTS], bel[S_VALS], bel[S_SUMS], bel[S_READINGS]
+    jstates, jprobs, digits = bel[S_STATES], bel[S_PROBS], bel[S_DIGITS]
+    n, depth = vals.shape
+    if conditioned:
+        check = terminated
+        if not check:
+            check = True
+            for k in range(n):
+                if near_terminal[k, readings[0, k]] == 0:
+                    check = False
+                    break
+        if check:  # `_factored_joint`: the product support, robot n-1 fastest
+            count = 1
+            for k in range(n):
+                count *= allowed_count[k, readings[0, k]]
+            go = terminated
+            for f in range(count):
+                rest = f
+                for k in range(n - 1, -1, -1):
+                    size = allowed_count[k, readings[0, k]]
+                    digits[k] = rest % size
+                    rest //= size
+                state, prob = 0, 0.0
+                for k in range(n):
+                    i = digits[k]
+                    state += allowed[k, readings[0, k], i] * pose_strides[k]
+                    v = vals[k, i] / sums[k]
+                    prob = v if k == 0 else prob * v
+                jstates[f], jprobs[f] = state, prob
+                if terminal[state] != 0 and prob != 0.0:
+                    go = True
+            if go:  # `_set_joint`: keep the states agreeing with the flag (still ascending)
+                kept, nonzero = 0, False
+                for f in range(count):
+                    if (terminal[jstates[f]] != 0) == terminated:
+                        jstates[kept], jprobs[kept] = jstates[f], jprobs[f]
+                        nonzero = nonzero or jprobs[kept] != 0.0
+                        kept += 1
+                if not nonzero:
+                    ibel[B_ERROR] = 1
+                    return
+                _normalise_joint(kept, tab, bel)
+                return
+    mls = 0
+    for k in range(n):
+        best = 0
+        for i in range(1, depth):
+            if vals[k, i] > vals[k, best]:
+                best = i
+        mls += allowed[k, readings[0, k], best] * pose_strides[k]
+    ibel[B_JOINT], ibel[B_MLS] = 0, mls
+
+
+@njit(cache=True, _nrt=False)
+def _factored_step(joint, terminated, tab, bel):
+    """`BeliefStateWrapper._factored_step`: each robot's block ``O(r1 | q) P(q | p, a)`` times
+    its values, the products added in column order; rescaled when a total is below 1e-30."""
+    blocks, block_ptr, block_row = tab[T_BLOCKS], tab[T_BLOCK_PTR], tab[T_BLOCK_ROW]
+    block_reading, block_base = tab[T_BLOCK_READING], tab[T_BLOCK_BASE]
+    pose_counts = tab[T_POSE_COUNTS]
+    action_strides, action_counts = tab[T_ACTION_STRIDES], tab[T_ACTION_COUNTS]
+    ibel, vals, sums, readings = bel[S_INTS], bel[S_VALS], bel[S_SUMS], bel[S_READINGS]
+    post, rows = bel[S_POST], bel[S_ROWS]
+    n, depth = vals.shape
+    for k in range(n):
+        a = (joint // action_strides[k]) % action_counts[k]
+        at = block_base[k] + a * pose_counts[k] + readings[0, k]
+        lo, hi = block_ptr[at], block_ptr[at + 1]
+        r1 = readings[1, k]
+        while lo < hi:  # bisect for r1 among the entries' new readings
+            mid = (lo + hi) // 2
+            if block_reading[mid] < r1:
+                lo = mid + 1
+            else:
+                hi = mid
+        if lo == block_ptr[at + 1] or block_reading[lo] != r1:
+            ibel[B_ERROR] = 1  # a reading of zero likelihood: impossible with the true noise
+            return
+        rows[k] = block_row[lo]
+    lowest = np.inf
+    for k in range(n):
+        row = rows[k]
+        for i in range(depth + 1):
+            acc = blocks[row, i, 0] * vals[k, 0]
+            for j in range(1, depth):
+                acc = acc + blocks[row, i, j] * vals[k, j]
+            post[k, i] = acc
+        if post[k, depth] == 0.0:
+            ibel[B_ERROR] = 1
+            return
+        lowest = min(lowest, post[k, depth])
+    for k in range(n):
+        total = post[k, depth]
+        for i in range(depth):
+            vals[k, i] = post[k, i] / total if lowest < 1e-30 else post[k, i]
+        sums[k] = 1.0 if lowest < 1e-30 else total
+        readings[0, k] = readings[1, k]
+    _finish_factored(terminated, True, tab, bel)
+
+
+@njit(cache=True, _nrt=False)
+def _belief_step(s2, joint, terminated, noise, block, tab, rng, bel):
+    """`BeliefStateWrapper.step`'s sensing and filtering after the base env reached `s2`."""
+    _sense(s2, noise, block, tab, rng, bel)
+    if bel[S_INTS][B_JOINT] == 0:
+        _factored_step(joint, terminated, tab, bel)
+    else:
+        readings = bel[S_READINGS]
+        for k in range(readings.shape[1]):
+            readings[0, k] = readings[1, k]
+        _joint_step(joint, terminated, tab, bel)
+
+
+@njit(cache=True, _nrt=False)
+def _belief_reset(s, noise, block, factored, tab, rng, bel):
+    """`BeliefStateWrapper.reset` (no seed, no options) after the base env reset to `s`."""
+    allowed, allowed_count = tab[T_ALLOWED], tab[T_ALLOWED_COUNT]
+    likelihood, marginals = tab[T_LIKELIHOOD], tab[T_MARGINALS]
+    _sense(s, noise, block, tab, rng, bel)
+    ibel, vals, sums, readings = bel[S_INTS], bel[S_VALS], bel[S_SUMS], bel[S_READINGS]
+    n, depth = vals.shape
+    for k in range(n):
+        readings[0, k] = readings[1, k]
+    if factored:
+        for k in range(n):
+            r = readings[0, k]
+            for i in range(depth):
+                vals[k, i] = 0.0
+            for i in range(allowed_count[k, r]):
+                vals[k, i] = likelihood[k, r, i] * marginals[k, allowed[k, r, i]]
+            total = vals[k, 0]
+            for i in range(1, depth):
+                total = total + vals[k, i]
+            if total == 0.0:
+                ibel[B_ERROR] = 1
+                return
+            sums[k] = total
+        _finish_factored(False, False, tab, bel)
+    else:  # `_joint_correct` of the initial distribution
+        initial_states, initial_probs = tab[T_INITIAL_STATES], tab[T_INITIAL_PROBS]
+        pstates, pw = bel[S_ENTRY_STATES], bel[S_ENTRY_WEIGHTS]
+        m = 0
+        for i in range(initial_states.shape[0]):
+            if initial_probs[i] > 0:
+                pstates[m] = initial_states[i]
+                pw[m] = initial_probs[i] * _joint_likelihood(initial_states[i], tab, readings)
+                m += 1
+        _merge_joint(m, tab, bel)
+
+
 @njit(cache=True, _nrt=False)
 def run(
     n_steps, fparams, iparams, sched,
     head, outcomes, rewards, initial_cdf, optimal,
-    env_rng, env_buf, ienv,
+    env_rng, env_buf, ienv, tab, sensor_rng, bel,
     rngs, sbuf, spos, explored,
     q, n_sa, n_s, hist, policy, gmin, buffers, counters,
     own, rest, stride, num_own, width, team_strides,
@@ -488,6 +839,12 @@ def run(
 
     A row is written whenever the step count reaches a multiple of the logging interval; with
     ``iparams[I_STOP_AT_LOG]`` the chunk ends there (the caller runs its callback).
+
+    ``s`` is the base env's true state (it steps the env and indexes `optimal`), ``key`` the
+    learners' state: ``s`` itself, or with ``iparams[I_BELIEF]`` the most likely state of the
+    belief wrapper's filter (`tab`, `sensor_rng`, `bel`; stubs otherwise), which runs after
+    every env step and reset. A filter error (a reading of zero likelihood) ends the call at
+    that step, before its updates, with ``bel[S_INTS][B_ERROR]`` set.
     """
     algo = iparams[I_ALGO]
     m = iparams[I_M]
@@ -505,10 +862,14 @@ def run(
     omega, alpha, beta = fparams[F_OMEGA], fparams[F_ALPHA], fparams[F_BETA]
     hysteretic = algo == HYSTERETIC_Q
     num_robots = q.shape[1]
+    has_belief, factored = iparams[I_BELIEF] != 0, iparams[I_FACTORED] != 0
+    noise, sensor_block = fparams[F_NOISE], iparams[I_SENSOR_BLOCK]
+    ibel = bel[S_INTS]
     rows = 0
     done = 0
     while done < n_steps:
         s = ienv[E_STATE]
+        key = ibel[B_MLS] if has_belief else s
         if speculate == SPECULATE_ALL:  # the likely next state of every joint action
             for j in range(num_joint):
                 guess = np.int64(head_next[s * num_joint + j])
@@ -518,9 +879,9 @@ def run(
             saved = spos[r, 0]
             while True:
                 action, was_explored = _decide(
-                    fparams, iparams, sched, r, s, q, n_sa, n_s, hist, policy, gmin,
+                    fparams, iparams, sched, r, key, q, n_sa, n_s, hist, policy, gmin,
                     own, rest, stride, num_own, width, sbuf, spos, vals, weights, positions,
-                    sample, best,
+                    sample, best, True,
                 )  # fmt: skip
                 if action >= 0:
                     break
@@ -546,22 +907,23 @@ def run(
             for r in range(num_robots):
                 joint += actions[r] * team_strides[r]
         # ---------------------------------------------------------------- env step
-        key = s * num_joint + joint
-        u = _env_uniform(env_rng, env_buf, ienv, env_block)
-        if u < head_cdf[key]:  # the first outcome (the likeliest on the topo_nav worlds)
-            s2, f = np.int64(head_next[key]), head_flags[key]
-            reward = rewards[head_reward[key]]
-        else:  # bisect_right: the first outcome whose cdf exceeds u (the last kept one's is 1.0)
-            cdf, nxt, ridx, flags = outcomes
-            o = 1
-            while cdf[key, o] <= u:
-                o += 1
-            s2, f = np.int64(nxt[key, o]), flags[key, o]
-            reward = rewards[ridx[key, o]]
+        s2, f, reward = _env_step(
+            s, joint, num_joint, head, outcomes, rewards, env_rng, env_buf, ienv, env_block
+        )
         collision = (f & F_COLLISION) != 0
+        terminated = (f & F_TERMINAL) != 0
+        if has_belief:  # the wrapper senses s2 and filters
+            _belief_step(s2, joint, terminated, noise, sensor_block, tab, sensor_rng, bel)
+            if ibel[B_ERROR] != 0:
+                ienv[E_STATE] = s2
+                break
+            key2 = ibel[B_MLS]
+        else:
+            key2 = s2
         ienv[E_STATE] = s2
-        # what the next step reads, requested now: s2's record, first outcomes and optimal row
-        _prefetch_range(q, s2 * q.strides[0], q.strides[0])
+        # what the next step reads, requested now: key2's record, s2's first outcomes and
+        # optimal row
+        _prefetch_range(q, key2 * q.strides[0], q.strides[0])
         _prefetch_range(
             head_cdf, s2 * num_joint * head_cdf.strides[0], num_joint * head_cdf.strides[0]
         )
@@ -570,17 +932,16 @@ def run(
         ienv[E_CYCLES] += 1
         ienv[E_COLLISION] = 1 if collision else 0
         ienv[E_RESET] = 0
-        terminated = (f & F_TERMINAL) != 0
         truncated = (not terminated) and ienv[E_CYCLES] >= max_cycles
         if has_optimal and optimal[s, joint]:
             acc[A_OPTIMAL] += 1
         # ---------------------------------------------------------------- updates
         for r in range(num_robots):
             c = joint if joint_table else own[r, joint]
-            if algo == CQL and eps_global and n_sa[s, r, c] == gmin[r, 0]:
+            if algo == CQL and eps_global and n_sa[key, r, c] == gmin[r, 0]:
                 gmin[r, 1] -= 1
                 if gmin[r, 1] == 0:
-                    n_sa[s, r, c] += 1
+                    n_sa[key, r, c] += 1
                     low, count = n_sa[0, r, 0], 0
                     for x in range(n_sa.shape[0]):
                         for a in range(width[r]):
@@ -589,58 +950,58 @@ def run(
                                 low, count = v, 1
                             elif v == low:
                                 count += 1
-                    n_sa[s, r, c] -= 1
+                    n_sa[key, r, c] -= 1
                     gmin[r, 0], gmin[r, 1] = low, count
             if algo == DISTRIBUTED_Q:
-                n_sa[s, r, c] += 1
-                n_s[s, r] += 1
-                before = q[s, r, 0]
+                n_sa[key, r, c] += 1
+                n_s[key, r] += 1
+                before = q[key, r, 0]
                 for a in range(1, width[r]):
-                    if q[s, r, a] > before:
-                        before = q[s, r, a]
+                    if q[key, r, a] > before:
+                        before = q[key, r, a]
                 if terminated:
                     target = reward
                 else:
-                    top = q[s2, r, 0]
+                    top = q[key2, r, 0]
                     for a in range(1, width[r]):
-                        if q[s2, r, a] > top:
-                            top = q[s2, r, a]
+                        if q[key2, r, a] > top:
+                            top = q[key2, r, a]
                     target = reward + gamma * top
-                if target > q[s, r, c]:
-                    q[s, r, c] = target
-                after = q[s, r, 0]
+                if target > q[key, r, c]:
+                    q[key, r, c] = target
+                after = q[key, r, 0]
                 for a in range(1, width[r]):
-                    if q[s, r, a] > after:
-                        after = q[s, r, a]
-                if after > before or policy[s, r] < 0:
+                    if q[key, r, a] > after:
+                        after = q[key, r, a]
+                if after > before or policy[key, r] < 0:
                     for a in range(width[r]):
-                        vals[a] = q[s, r, a]
+                        vals[a] = q[key, r, a]
                     saved = spos[r, 0]
                     while True:
                         choice = _greedy(vals, width[r], r, sbuf, spos, best)
                         if choice >= 0:
                             break
                         saved = _refill(r, rngs[r], sbuf, spos, saved, block)
-                    policy[s, r] = choice
+                    policy[key, r] = choice
             else:
-                n_sa[s, r, c] += 1
-                n_s[s, r] += 1
+                n_sa[key, r, c] += 1
+                n_s[key, r] += 1
                 _learn(
-                    q, n_sa, r, s, c, reward, s2, terminated, width[r], gamma,
+                    q, n_sa, r, key, c, reward, key2, terminated, width[r], gamma,
                     const_alpha, alpha, omega, hysteretic, beta, sched,
                 )  # fmt: skip
             if algo == CQL:
-                start, length = np.int64(hist[s, r, 0]), np.int64(hist[s, r, 1])
+                start, length = np.int64(hist[key, r, 0]), np.int64(hist[key, r, 1])
                 if length < m:
                     at = start + length
-                    hist[s, r, 2 + (at - m if at >= m else at)] = joint
-                    hist[s, r, 1] = length + 1
+                    hist[key, r, 2 + (at - m if at >= m else at)] = joint
+                    hist[key, r, 1] = length + 1
                 else:
-                    hist[s, r, 2 + start] = joint
-                    hist[s, r, 0] = start + 1 if start + 1 < m else 0
+                    hist[key, r, 2 + start] = joint
+                    hist[key, r, 0] = start + 1 if start + 1 < m else 0
             if replay > 0:
                 _replay(
-                    q, n_sa, r, s, joint, reward, s2, terminated, replay, buffers, counters,
+                    q, n_sa, r, key, joint, reward, key2, terminated, replay, buffers, counters,
                     own, width[r], joint_table, gamma, const_alpha, alpha, omega, hysteretic,
                     beta, sched,
                 )  # fmt: skip
@@ -658,10 +1019,13 @@ def run(
             acc[A_TOTAL_EPISODES] += 1
             facc[G_EPISODE_RETURN] = 0.0
             u = _env_uniform(env_rng, env_buf, ienv, env_block)
-            ienv[E_STATE] = _bisect_right(initial_cdf, u)
+            s = _bisect_right(initial_cdf, u)
+            ienv[E_STATE] = s
             ienv[E_CYCLES] = 0
             ienv[E_COLLISION] = 0
             ienv[E_RESET] = 1
+            if has_belief:
+                _belief_reset(s, noise, sensor_block, factored, tab, sensor_rng, bel)
         if acc[A_TIMESTEPS] % log_interval == 0:
             for i in range(NUM_ACC):
                 irows[rows, i] = acc[i]
@@ -674,3 +1038,84 @@ def run(
             if stop_at_log:
                 break
     return done, rows
+
+
+@njit(cache=True, _nrt=False)
+def evaluate(
+    episodes, fparams, iparams, sched,
+    head, outcomes, rewards, initial_cdf,
+    env_rng, env_buf, ienv, tab, sensor_rng, bel,
+    rngs, sbuf, spos, explored,
+    q, n_sa, n_s, hist, policy, gmin,
+    own, rest, stride, num_own, width, team_strides,
+    returns, counts, vals, weights, best, positions, sample, actions,
+):  # fmt: skip
+    """`episodes` episodes of `TabularTeam.predict` (`state.evaluate_compiled`): exploration
+    off, the predict streams in `rngs`/`sbuf`/`spos`, the tables only read. The first episode
+    starts from the env's current state (just reset), the others from a reset. Episode e
+    writes ``returns[e] = (discounted return at fparams[F_GAMMA], return)`` and
+    ``counts[e] = (terminated, steps with a collision, length)``. Returns the episodes done
+    (fewer after a filter error, see `run`)."""
+    algo = iparams[I_ALGO]
+    max_cycles, num_joint = iparams[I_MAX_CYCLES], iparams[I_JOINT]
+    block, env_block = iparams[I_BLOCK], iparams[I_ENV_BLOCK]
+    has_belief, factored = iparams[I_BELIEF] != 0, iparams[I_FACTORED] != 0
+    noise, sensor_block = fparams[F_NOISE], iparams[I_SENSOR_BLOCK]
+    gamma = fparams[F_GAMMA]
+    ibel = bel[S_INTS]
+    num_robots = q.shape[1]
+    for e in range(episodes):
+        if e > 0:
+            s = _bisect_right(initial_cdf, _env_uniform(env_rng, env_buf, ienv, env_block))
+            ienv[E_STATE], ienv[E_CYCLES], ienv[E_COLLISION], ienv[E_RESET] = s, 0, 0, 1
+            if has_belief:
+                _belief_reset(s, noise, sensor_block, factored, tab, sensor_rng, bel)
+                if ibel[B_ERROR] != 0:
+                    return e
+        total, discounted, discount = 0.0, 0.0, 1.0
+        collisions, length, terminated = 0, 0, False
+        while True:
+            s = ienv[E_STATE]
+            key = ibel[B_MLS] if has_belief else s
+            for r in range(num_robots):
+                saved = spos[r, 0]
+                while True:
+                    action, was_explored = _decide(
+                        fparams, iparams, sched, r, key, q, n_sa, n_s, hist, policy, gmin,
+                        own, rest, stride, num_own, width, sbuf, spos, vals, weights, positions,
+                        sample, best, False,
+                    )  # fmt: skip
+                    if action >= 0:
+                        break
+                    saved = _refill(r, rngs[r], sbuf, spos, saved, block)
+                actions[r] = action
+                explored[r] = was_explored
+            if algo == CENTRAL_Q:
+                joint = actions[0]
+            else:
+                joint = 0
+                for r in range(num_robots):
+                    joint += actions[r] * team_strides[r]
+            s2, f, reward = _env_step(
+                s, joint, num_joint, head, outcomes, rewards, env_rng, env_buf, ienv, env_block
+            )
+            terminated = (f & F_TERMINAL) != 0
+            collision = (f & F_COLLISION) != 0
+            if has_belief:
+                _belief_step(s2, joint, terminated, noise, sensor_block, tab, sensor_rng, bel)
+                if ibel[B_ERROR] != 0:
+                    return e
+            ienv[E_STATE] = s2
+            ienv[E_CYCLES] += 1
+            ienv[E_COLLISION] = 1 if collision else 0
+            ienv[E_RESET] = 0
+            total += reward
+            discounted += discount * reward
+            discount *= gamma
+            collisions += 1 if collision else 0
+            length += 1
+            if terminated or ienv[E_CYCLES] >= max_cycles:
+                break
+        returns[e, 0], returns[e, 1] = discounted, total
+        counts[e, 0], counts[e, 1], counts[e, 2] = 1 if terminated else 0, collisions, length
+    return episodes

@@ -1,8 +1,12 @@
-"""`learn_compiled`: a `TabularTeam`'s learners and env as arrays, the kernel, and back.
+"""`learn_compiled`: a `TabularTeam`'s learners and env as arrays, the kernel, and back;
+`evaluate_compiled`: Monte-Carlo episodes of its `predict` policy the same way.
 
 The conversion goes through the learners' public state: `tables()`/`load_tables()` (what `save`
 and `load` use) and `UniformStream.get_state()`/`set_state()`; the env's state is its Generator
-``np_random``, the unread rest of its uniform buffer, the joint state and the step counter. After
+``np_random``, the unread rest of its uniform buffer, the joint state and the step counter. A
+belief wrapper (`BeliefStateWrapper(world, output="mls")`) adds its constant tables
+(`filter_tables()`, see `belief_tables`) and its sensor and filter state (`get_sim_state()` /
+`set_sim_state()`, see `belief_state`): its Generator is read by the kernel in place. After
 `learn_compiled` the learners hold ordinary Python tables again, so `predict`, `save`/`load`
 and the Python backend continue from exactly where the kernel stopped. The kernel's arrays are
 laid out for it (one record per state, see `state_records` and `env_tables`), and the cyclic
@@ -10,9 +14,10 @@ garbage collector is paused while the tables are converted (`_gc_paused`: the te
 of small lists made no garbage, but collecting them cost more than the conversion itself).
 
 Exact equivalence with the Python loop holds because both read every random stream (one per robot,
-one for the env) in the same order and refill it in the same blocks from the same Generator, and
-the kernel repeats the Python float operations in the same order (Python's ``sum`` of the
-Boltzmann weights included: plain on 3.11, Neumaier-compensated on 3.12+).
+one for the env, one for the sensor) in the same order and refill it in the same blocks from the
+same Generator, and the kernel repeats the Python float operations in the same order (Python's
+``sum`` of the Boltzmann weights included: plain on 3.11, Neumaier-compensated on 3.12+; the
+filter's sums have an order fixed by the wrapper itself).
 """
 
 from __future__ import annotations
@@ -152,31 +157,170 @@ def _field(record: np.ndarray, offset: int, dtype, shape: tuple[int, ...] = ()) 
     return view
 
 
-def check_env(team) -> Any:
-    """The team's `TeamNavEnv`, or a clear error naming what the compiled backend needs."""
+def check_env(team) -> tuple[Any, Any]:
+    """``(world, wrapper)``: the team's `TeamNavEnv` and its `BeliefStateWrapper` (None when the
+    team learns on the bare world), or a clear error naming what the compiled backend needs."""
     from topo_nav_env.core import TeamNavEnv
+    from topo_nav_env.wrappers import BeliefStateWrapper
 
     adapter, env = team.adapter, team.adapter.env
     need = (
         "backend='numba' needs an env exposing an exact tabular model (env.model and "
         "env.joint_state, as every topo_nav world does)"
     )
-    if adapter.keyed_by != "model":
+    if isinstance(env, BeliefStateWrapper):
+        world, wrapper = env.env, env
+        problems = []
+        if env.output != "mls":
+            problems.append(f"output={env.output!r} (the learners would key on belief vectors)")
+        if not isinstance(world, TeamNavEnv):
+            problems.append(f"it wraps a {type(world).__name__}, not a topo_nav world itself")
+        if env.filter_noise != env.sensor_noise:
+            problems.append(
+                f"filter_noise={env.filter_noise} differs from sensor_noise={env.sensor_noise} "
+                "(a mis-specified filter meets readings of zero likelihood, whose restart the "
+                "compiled filter does not implement)"
+            )
+        if not getattr(adapter, "key_is_joint_pose", False):
+            problems.append(
+                f"the learners are keyed by {adapter.keyed_by!r}, not by the joint pose their "
+                "robot observes (state_key='observation' or 'joint_observation')"
+            )
+        if problems:
+            raise ValueError(
+                "backend='numba' runs the belief wrapper as BeliefStateWrapper(<topo_nav world>, "
+                "output='mls') with filter_noise == sensor_noise and learners keyed by the "
+                f"observed joint pose; this one has {'; '.join(problems)}; use backend='python'"
+            )
+    else:
         missing = [name for name in ("model", "joint_state") if not hasattr(env, name)]
         if adapter.keyed_by == "state_fn":
-            why = "a state_fn replaces the model's state key"
-        else:
-            why = f"{type(env).__name__} lacks {' and '.join(missing) or 'them'}"
-        raise ValueError(f"{need}: {why}; use backend='python'")
-    if not isinstance(env, TeamNavEnv):
-        raise ValueError(
-            f"{need} and is simulated from that model, so it must be the world itself: "
-            f"{type(env).__name__} wraps or replaces a TeamNavEnv and may change its observations "
-            "or randomness; use backend='python'"
-        )
-    if env.render_mode == "human":
+            raise ValueError(
+                f"{need}: a state_fn replaces the model's state key; use backend='python'"
+            )
+        if missing:
+            why = f"{type(env).__name__} lacks {' and '.join(missing)}"
+            raise ValueError(f"{need}: {why}; use backend='python'")
+        if not isinstance(env, TeamNavEnv):
+            raise ValueError(
+                f"{need} and is simulated from that model, so it must be the world itself (or "
+                f"BeliefStateWrapper(world, output='mls')): {type(env).__name__} wraps or "
+                "replaces a TeamNavEnv and may change its observations or randomness; use "
+                "backend='python'"
+            )
+        if adapter.keyed_by != "model":
+            raise ValueError(
+                f"{need}: its learners are keyed by {adapter.keyed_by!r}, not by the model's "
+                "state; use backend='python'"
+            )
+        world, wrapper = env, None
+    if world.render_mode == "human":
         raise ValueError("backend='numba' cannot render while learning; use render_mode=None")
-    return env
+    return world, wrapper
+
+
+# ---------------------------------------------------------------------- the belief wrapper
+BELIEF_TABLES = (  # `BeliefStateWrapper.filter_tables()` in the kernel's order (loop.T_*)
+    "blocks", "block_ptr", "block_reading", "block_row", "block_base", "allowed",
+    "allowed_count", "likelihood", "near_terminal", "marginals", "neighbours", "neighbour_count",
+    "terminal", "initial_states", "initial_probs", "pose_strides", "pose_counts",
+    "action_strides", "action_counts",
+)  # fmt: skip
+_BELIEF_STUB_DTYPES = (  # dtypes and ranks of the kernel's belief tables (no wrapper: stubs)
+    (np.float64, 3), (np.int64, 1), (np.int64, 1), (np.int64, 1), (np.int64, 1),
+    (np.int64, 3), (np.int64, 2), (np.float64, 3), (np.uint8, 2), (np.float64, 2),
+    (np.int64, 3), (np.int64, 2), (np.uint8, 1), (np.int64, 1), (np.float64, 1),
+    (np.int64, 1), (np.int64, 1), (np.int64, 1), (np.int64, 1), (np.int64, 3), (np.float64, 3),
+)  # fmt: skip
+
+
+def _readonly(array: np.ndarray) -> np.ndarray:
+    """A read-only C-contiguous view (one array type for numba, so one compiled kernel)."""
+    view = np.ascontiguousarray(array).view()
+    view.flags.writeable = False
+    return view
+
+
+def belief_tables(wrapper, model) -> tuple[np.ndarray, ...]:
+    """The kernel's constant belief tables (`BELIEF_TABLES`, then the model's next states and
+    probabilities, which the joint filter predicts through); stubs without a wrapper."""
+    if wrapper is None:
+        return tuple(
+            _readonly(np.zeros((1,) * rank, dtype=dtype)) for dtype, rank in _BELIEF_STUB_DTYPES
+        )
+    tables = wrapper.filter_tables()
+    arrays = [tables[name] for name in BELIEF_TABLES]
+    arrays += [
+        np.asarray(model.next_states, dtype=np.int64),
+        np.asarray(model.next_probs, dtype=np.float64),
+    ]
+    out = tuple(_readonly(a) for a in arrays)
+    for a, (dtype, rank) in zip(out, _BELIEF_STUB_DTYPES, strict=True):
+        assert a.dtype == dtype and a.ndim == rank, (a.dtype, a.ndim)
+    return out
+
+
+def belief_state(wrapper, model) -> tuple[np.ndarray, ...]:
+    """The wrapper's `get_sim_state` as the kernel's arrays (loop.S_*) with scratch sized for
+    the joint filter: after a correction its support lies in the product of the readings'
+    allowed pose sets, so a prediction makes at most that times `num_outcomes` entries (or the
+    initial distribution's support, for a joint filter's reset); stubs without a wrapper."""
+    if wrapper is None:
+        n = depth = cap = 1
+        num_states, block = 1, 1
+        state = None
+    else:
+        tables = wrapper.filter_tables()
+        state = wrapper.get_sim_state()
+        n, depth = tables["allowed"].shape[0], int(tables["depth"])
+        support = int(np.prod(tables["allowed_count"].max(axis=1)))
+        held = 0 if state["joint"] is None else len(state["joint"][0])
+        initial = len(tables["initial_states"])
+        cap = max(support * model.num_outcomes, initial, held, 1)
+        num_states, block = model.num_states, int(tables["uniform_block"])
+    ints = np.zeros(loop.NUM_BINTS, dtype=np.int64)
+    vals, sums = np.zeros((n, depth)), np.ones(n)
+    readings = np.zeros((2, n), dtype=np.int64)
+    states, probs = np.zeros(cap, dtype=np.int64), np.zeros(cap)
+    rest = [] if state is None else state["uniforms"]
+    buffer = np.zeros(max(block, len(rest)))
+    buffer[: len(rest)] = rest
+    ints[loop.B_LEN] = len(rest)
+    if state is not None:
+        readings[:] = state["readings"]
+        ints[loop.B_MLS] = state["mls"]
+        if state["joint"] is None:
+            vals[:], sums[:] = state["vals"], state["sums"]
+        else:
+            held_states, held_probs = state["joint"]
+            ints[loop.B_JOINT], ints[loop.B_COUNT] = 1, len(held_states)
+            states[: len(held_states)], probs[: len(held_states)] = held_states, held_probs
+    return (
+        buffer, ints, vals, sums, readings, states, probs,
+        np.zeros((n, depth + 1)), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64),
+        np.zeros(cap, dtype=np.int64), np.zeros(cap), np.full(num_states, -1, dtype=np.int64),
+    )  # fmt: skip
+
+
+def _belief_write_back(wrapper, bel) -> None:
+    """The kernel's belief arrays back into the wrapper (`set_sim_state`)."""
+    ints, readings = bel[loop.S_INTS], bel[loop.S_READINGS]
+    joint = None
+    if ints[loop.B_JOINT]:
+        count = int(ints[loop.B_COUNT])
+        joint = (bel[loop.S_STATES][:count].copy(), bel[loop.S_PROBS][:count].copy())
+    wrapper.set_sim_state(
+        {
+            "bit_generator": wrapper.sensor_rng.bit_generator.state,
+            "uniforms": bel[loop.S_BUFFER][ints[loop.B_POS] : ints[loop.B_LEN]].tolist(),
+            "readings": tuple(readings[0].tolist()),
+            "vals": None if joint is not None else bel[loop.S_VALS].copy(),
+            "sums": None if joint is not None else bel[loop.S_SUMS].tolist(),
+            "joint": joint,
+            "mls": int(ints[loop.B_MLS]),
+            "warned": wrapper.get_sim_state()["warned"],
+        }
+    )
 
 
 # ---------------------------------------------------------------------- the learners
@@ -240,9 +384,9 @@ def state_records(num_states: int, num_robots: int, width: int, m: int, counts, 
     return views["q"], views["n_sa"], views["n_s"], views["hist"]
 
 
-def pack(team, algo: int, total_timesteps: int = 0) -> dict[str, Any]:
+def pack(team, algo: int, total_timesteps: int = 0, replay: bool = True) -> dict[str, Any]:
     """The learners' tables, histories, counters and streams as per-state records and
-    stacked per-robot arrays."""
+    stacked per-robot arrays (without `replay`, stubs for the replay rings)."""
     learners = team.learners
     with _gc_paused():
         tables = [learner.tables() for learner in learners]
@@ -269,17 +413,11 @@ def pack(team, algo: int, total_timesteps: int = 0) -> dict[str, Any]:
             gmin[r] = t["global_min"]
         if "policy" in t:
             policy[:, r] = t["policy"]
-    buffers, counters = _replay_arrays(learners, tables, total_timesteps)
-    rests = [learner.stream.get_state()["rest"] for learner in learners]
-    # room for a refill after the draws of an unfinished decision (at most k + 2 of them)
+    buffers, counters = _replay_arrays(learners, tables, total_timesteps if replay else None)
     k = learners[0].k if algo == loop.CQL else 1
-    sbuf = np.zeros((num_robots, max([BLOCK, *map(len, rests)]) + BLOCK + k + 2))
-    spos = np.zeros((num_robots, 2), dtype=np.int64)
-    for r, rest in enumerate(rests):
-        sbuf[r, : len(rest)] = rest
-        spos[r, 1] = len(rest)
+    rngs, sbuf, spos = stream_arrays([learner.stream for learner in learners], k)
     return {
-        "rngs": tuple(learner.stream.rng for learner in learners),
+        "rngs": rngs,
         "sbuf": sbuf,
         "spos": spos,
         "explored": np.array([learner.explored for learner in learners], dtype=np.bool_),
@@ -302,12 +440,35 @@ def pack(team, algo: int, total_timesteps: int = 0) -> dict[str, Any]:
     }
 
 
-def _replay_arrays(learners, tables, total_timesteps: int) -> tuple[tuple, np.ndarray]:
+def stream_arrays(streams, k: int = 1) -> tuple[tuple, np.ndarray, np.ndarray]:
+    """`UniformStream`s as the kernel reads them: their Generators, and each one's unread rest
+    in a row of ``sbuf`` (``spos[r] = [read, held]``) with room for a refill after the draws of
+    an unfinished decision (at most k + 2 of them)."""
+    rests = [stream.get_state()["rest"] for stream in streams]
+    sbuf = np.zeros((len(streams), max([BLOCK, *map(len, rests)]) + BLOCK + k + 2))
+    spos = np.zeros((len(streams), 2), dtype=np.int64)
+    for r, rest in enumerate(rests):
+        sbuf[r, : len(rest)] = rest
+        spos[r, 1] = len(rest)
+    return tuple(stream.rng for stream in streams), sbuf, spos
+
+
+def _set_streams(streams, sbuf, spos) -> None:
+    """The kernel's stream buffers back into the `UniformStream`s (their Generators advanced
+    in place)."""
+    for stream, (pos, length), row in zip(streams, spos, sbuf, strict=True):
+        stream.set_state(
+            {"bit_generator": stream.rng.bit_generator.state, "rest": row[pos:length].tolist()}
+        )
+
+
+def _replay_arrays(learners, tables, total_timesteps: int | None) -> tuple[tuple, np.ndarray]:
     """The replay rings as ``(robot, slot)`` arrays, one per field, sized for the slots this
-    call can reach, and the ``[added, draws]`` counters (stubs without replay)."""
+    call can reach, and the ``[added, draws]`` counters (stubs without replay, or when
+    `total_timesteps` is None: a call that does not learn)."""
     num_robots = len(learners)
     counters = np.zeros((num_robots, 2), dtype=np.int64)
-    if not learners[0].replay:
+    if not learners[0].replay or total_timesteps is None:
         return tuple(np.zeros((num_robots, 1), dtype) for dtype in DTYPES), counters
     held = [len(t["replay_s"]) for t in tables]
     room = min(learners[0].buffer.capacity, max(held) + total_timesteps)
@@ -349,14 +510,7 @@ def unpack(team, algo: int, arrays: dict[str, Any]) -> None:
         with _gc_paused():  # the new tables are many small lists: no collection per thousand
             learner.load_tables(tables)
         learner.explored = bool(arrays["explored"][r])
-        pos, length = arrays["spos"][r]
-        rng = learner.stream.rng
-        learner.stream.set_state(
-            {
-                "bit_generator": rng.bit_generator.state,
-                "rest": arrays["sbuf"][r, pos:length].tolist(),
-            }
-        )
+    _set_streams([learner.stream for learner in team.learners], arrays["sbuf"], arrays["spos"])
 
 
 @contextlib.contextmanager
@@ -415,6 +569,46 @@ def _params(team, algo: int, optimal_known: bool, log_interval: int, env, arrays
     return fparams, iparams
 
 
+def _team_schedules(team, algo: int) -> np.ndarray:
+    explore, temperature, step = _schedules(team)
+    epsilon = team.learners[0].epsilon if algo == loop.CQL else None
+    return schedule_tables(explore, temperature, step, epsilon)
+
+
+def _scratch(team, arrays, iparams) -> tuple[np.ndarray, ...]:
+    """vals, weights, best, positions, sample, actions (the kernel cannot allocate)."""
+    max_own, k = int(arrays["num_own"].max()), int(iparams[loop.I_K])
+    return (
+        np.empty(max_own),
+        np.empty(max_own),
+        np.empty(max(max_own, arrays["num_joint"]), dtype=np.int64),
+        np.empty(max(arrays["m"], 1), dtype=np.int64),
+        np.empty(max(k, 1), dtype=np.int64),
+        np.empty(len(team.learners), dtype=np.int64),
+    )
+
+
+def _belief_arrays(wrapper, model, fparams, iparams) -> tuple:
+    """The kernel's ``(tab, sensor_rng, bel)`` for `wrapper` (stubs when None), and its
+    parameters set in `fparams`/`iparams`."""
+    tab, bel = belief_tables(wrapper, model), belief_state(wrapper, model)
+    if wrapper is None:
+        return tab, np.random.default_rng(0), bel
+    tables = wrapper.filter_tables()
+    iparams[loop.I_BELIEF] = 1
+    iparams[loop.I_FACTORED] = bool(tables["factored"])
+    iparams[loop.I_SENSOR_BLOCK] = tables["uniform_block"]
+    fparams[loop.F_NOISE] = tables["sensor_noise"]
+    return tab, wrapper.sensor_rng, bel
+
+
+FILTER_ERROR = (
+    "the compiled belief filter met a sensor reading of zero likelihood (the Python wrapper "
+    "would warn and restart the belief; with filter_noise == sensor_noise only an underflow of "
+    "the true state's probability does this); use backend='python'"
+)
+
+
 # ---------------------------------------------------------------------- the loop
 def learn_compiled(
     team,
@@ -426,9 +620,10 @@ def learn_compiled(
     """`TabularTeam.learn` with the loop compiled; the same results, returns `team`."""
     from cql_agents.team import _Progress
 
-    env = check_env(team)
+    world, wrapper = check_env(team)
+    env = team.env  # the world, or the belief wrapper around it
     algo = _algorithm(team)
-    model = env.model
+    model = world.model
     if team._optimal is None:
         team._optimal = optimal_action_mask(model)
     if team._env_needs_reset:
@@ -442,15 +637,17 @@ def learn_compiled(
     total_timesteps, log_interval = int(total_timesteps), int(log_interval)
 
     arrays = pack(team, algo, total_timesteps)
-    fparams, iparams = _params(team, algo, team._optimal is not None, log_interval, env, arrays)
+    fparams, iparams = _params(team, algo, team._optimal is not None, log_interval, world, arrays)
     tables = env_tables(model)
     optimal = np.ascontiguousarray(team._optimal, dtype=np.bool_)
-    rest = env._uniforms[env._next_uniform :]
+    rest = world._uniforms[world._next_uniform :]
     env_buf = np.zeros(max(ENV_BLOCK, len(rest)))
     env_buf[: len(rest)] = rest
     ienv = np.array(
-        [0, len(rest), env._state, env._cycles, int(bool(env.last_collision)), 0], dtype=np.int64
+        [0, len(rest), world._state, world._cycles, int(bool(world.last_collision)), 0],
+        dtype=np.int64,
     )
+    btab, sensor_rng, bel = _belief_arrays(wrapper, model, fparams, iparams)
     acc = np.zeros(loop.NUM_ACC, dtype=np.int64)
     acc[loop.A_TOTAL_EPISODES] = team._episodes
     acc[loop.A_TIMESTEPS] = team.num_timesteps
@@ -468,18 +665,7 @@ def learn_compiled(
     frows = np.zeros((max_rows, loop.NUM_FACC))
     progress = _Progress(total_timesteps) if progress_bar else None
     a = arrays
-    explore, temperature, step = _schedules(team)
-    epsilon = team.learners[0].epsilon if algo == loop.CQL else None
-    sched = schedule_tables(explore, temperature, step, epsilon)
-    max_own, k = int(a["num_own"].max()), int(iparams[loop.I_K])
-    scratch = (  # vals, weights, best, positions, sample, actions (the kernel cannot allocate)
-        np.empty(max_own),
-        np.empty(max_own),
-        np.empty(max(max_own, a["num_joint"]), dtype=np.int64),
-        np.empty(max(a["m"], 1), dtype=np.int64),
-        np.empty(max(k, 1), dtype=np.int64),
-        np.empty(len(team.learners), dtype=np.int64),
-    )
+    sched, scratch = _team_schedules(team, algo), _scratch(team, arrays, iparams)
     start = tick = time.perf_counter()
     remaining, stopped = total_timesteps, False
     try:
@@ -488,7 +674,7 @@ def learn_compiled(
             t0 = time.perf_counter()
             done, rows = loop.run(
                 min(remaining, chunk), fparams, iparams, sched,
-                *tables, optimal, env.np_random, env_buf, ienv,
+                *tables, optimal, world.np_random, env_buf, ienv, btab, sensor_rng, bel,
                 a["rngs"], a["sbuf"], a["spos"], a["explored"],
                 a["q"], a["n_sa"], a["n_s"], a["hist"], a["policy"],
                 a["gmin"], a["buffers"], a["counters"], a["own"], a["rest"], a["stride"], a["num_own"], a["width"],
@@ -496,6 +682,8 @@ def learn_compiled(
             )  # fmt: skip
             t1 = time.perf_counter()
             remaining -= done
+            if bel[loop.S_INTS][loop.B_ERROR]:
+                raise RuntimeError(FILTER_ERROR)
             for i in range(rows):
                 step = int(irows[i, loop.A_TIMESTEPS])
                 now = t0 + (t1 - t0) * (step - first_step) / max(done, 1)
@@ -517,31 +705,149 @@ def learn_compiled(
                     progress.update(step)
                 if callback is not None:
                     # the callback may predict or save: give it the current tables
-                    _write_back(team, env, algo, arrays, acc, facc, env_buf, ienv)
+                    _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, bel)
                     stopped = callback(row) is False
     finally:
-        _write_back(team, env, algo, arrays, acc, facc, env_buf, ienv)
+        _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, bel)
         if progress:
             progress.close()
     return team
 
 
-def _write_back(team, env, algo, arrays, acc, facc, env_buf, ienv) -> None:
+def _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, bel) -> None:
     unpack(team, algo, arrays)
     team.num_timesteps = int(acc[loop.A_TIMESTEPS])
     team._episodes = int(acc[loop.A_TOTAL_EPISODES])
     team._cumulative = float(facc[loop.G_CUMULATIVE])
     team._episode_return = float(facc[loop.G_EPISODE_RETURN])
-    team._last_key = None
-    env._uniforms = env_buf[ienv[loop.E_POS] : ienv[loop.E_LEN]].tolist()
-    env._next_uniform = 0
+    team._last_keys = None
+    world._uniforms = env_buf[ienv[loop.E_POS] : ienv[loop.E_LEN]].tolist()
+    world._next_uniform = 0
     state = int(ienv[loop.E_STATE])
-    env._state, env._cycles = state, int(ienv[loop.E_CYCLES])
-    env.last_collision = bool(ienv[loop.E_COLLISION])
-    env.agents = env.possible_agents[:]
-    obs = env._observation(state)
-    team._observations = dict.fromkeys(env.agents, obs)
+    world._state, world._cycles = state, int(ienv[loop.E_CYCLES])
+    world.last_collision = bool(ienv[loop.E_COLLISION])
+    world.agents = world.possible_agents[:]
     if ienv[loop.E_RESET]:
-        team._infos = {agent: {} for agent in env.agents}
+        infos = {agent: {} for agent in world.agents}
     else:
-        team._infos = {agent: {"collision": env.last_collision} for agent in env.agents}
+        infos = {agent: {"collision": world.last_collision} for agent in world.agents}
+    if wrapper is None:
+        team._observations = dict.fromkeys(world.agents, world._observation(state))
+        team._infos = infos
+    else:
+        _belief_write_back(wrapper, bel)
+        team._observations, team._infos = wrapper.outputs(infos)
+
+
+# ---------------------------------------------------------------------- evaluation
+def _check_eval_env(team, env) -> tuple[Any, Any]:
+    """``(world, wrapper)`` of an evaluation env, or a clear error."""
+    from topo_nav_env.core import TeamNavEnv
+    from topo_nav_env.wrappers import BeliefStateWrapper
+
+    if env is team.env:
+        raise ValueError(
+            "evaluate_compiled resets the env it runs: pass another instance of the world "
+            "(the team's own env holds its learning episode)"
+        )
+    if not getattr(team.adapter, "key_is_joint_pose", False):
+        raise ValueError(
+            f"evaluate_compiled needs learners keyed by the joint pose their robot observes; "
+            f"these are keyed by {team.adapter.keyed_by!r}"
+        )
+    world, wrapper = env, None
+    if isinstance(env, BeliefStateWrapper):
+        world, wrapper = env.env, env
+        if env.output != "mls" or env.filter_noise != env.sensor_noise:
+            raise ValueError(
+                "evaluate_compiled runs BeliefStateWrapper(world, output='mls') with "
+                f"filter_noise == sensor_noise, got output={env.output!r}, filter_noise="
+                f"{env.filter_noise}, sensor_noise={env.sensor_noise}"
+            )
+    if not isinstance(world, TeamNavEnv):
+        raise ValueError(
+            "evaluate_compiled runs a topo_nav world (a TeamNavEnv) or "
+            f"BeliefStateWrapper(world, output='mls') around one, got {type(env).__name__}"
+        )
+    if world.render_mode == "human":
+        raise ValueError("evaluate_compiled cannot render; use render_mode=None")
+    mine, theirs = team.adapter.model, world.model
+    if (tuple(mine.pose_counts), tuple(mine.action_counts)) != (
+        tuple(theirs.pose_counts),
+        tuple(theirs.action_counts),
+    ):
+        raise ValueError(
+            f"the env's world has pose counts {theirs.pose_counts} and action counts "
+            f"{theirs.action_counts}, the team's {mine.pose_counts} and {mine.action_counts}"
+        )
+    return world, wrapper
+
+
+def evaluate_compiled(team, env, episodes: int, seed: int | None, gamma: float | None = None):
+    """`episodes` episodes of ``team.predict`` on `env`, compiled; per-episode arrays.
+
+    Draw for draw the Python loop::
+
+        obs, infos = env.reset(seed=seed)             # then env.reset() before each further one
+        while env.agents:
+            obs, rewards, terms, truncs, infos = env.step(team.predict(obs))
+            reward = rewards[first agent]
+            discounted += discount * reward; discount *= gamma; undiscounted += reward
+            collisions += any(info["collision"] for info in infos.values()); length += 1
+
+    `env` is a topo_nav world or ``BeliefStateWrapper(world, output="mls")`` (filter_noise ==
+    sensor_noise), another instance than the team's; `gamma` defaults to its model's. The
+    team's tables are only read; its predict streams advance and its learners' ``explored``
+    flags end False, as after ``predict``; `env` ends as after the loop (its last episode over).
+    Returns ``{"discounted_return", "return", "success", "collisions", "length"}``, arrays of
+    one entry per episode, success = every robot reached its goal (terminated) and no step of
+    the episode had a collision.
+    """
+    if not isinstance(episodes, int | np.integer) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    world, wrapper = _check_eval_env(team, env)
+    model = world.model
+    gamma = model.gamma if gamma is None else gamma
+    if not isinstance(gamma, int | float) or not 0 < gamma <= 1:
+        raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+    algo = _algorithm(team)
+    env.reset(seed=seed)
+    arrays = pack(team, algo, 0, replay=False)
+    fparams, iparams = _params(team, algo, False, 1, world, arrays)
+    fparams[loop.F_GAMMA] = gamma
+    rngs, sbuf, spos = stream_arrays(team._predict_streams, max(int(iparams[loop.I_K]), 1))
+    rest = world._uniforms[world._next_uniform :]
+    env_buf = np.zeros(max(ENV_BLOCK, len(rest)))
+    env_buf[: len(rest)] = rest
+    ienv = np.array([0, len(rest), world._state, world._cycles, 0, 1], dtype=np.int64)
+    btab, sensor_rng, bel = _belief_arrays(wrapper, model, fparams, iparams)
+    returns = np.zeros((episodes, 2))
+    counts = np.zeros((episodes, 3), dtype=np.int64)
+    a = arrays
+    done = loop.evaluate(
+        episodes, fparams, iparams, _team_schedules(team, algo),
+        *env_tables(model), world.np_random, env_buf, ienv, btab, sensor_rng, bel,
+        rngs, sbuf, spos, a["explored"],
+        a["q"], a["n_sa"], a["n_s"], a["hist"], a["policy"], a["gmin"],
+        a["own"], a["rest"], a["stride"], a["num_own"], a["width"], a["team_strides"],
+        returns, counts, *_scratch(team, a, iparams),
+    )  # fmt: skip
+    _set_streams(team._predict_streams, sbuf, spos)
+    for learner in team.learners:
+        learner.explored = False
+    world._uniforms = env_buf[ienv[loop.E_POS] : ienv[loop.E_LEN]].tolist()
+    world._next_uniform = 0
+    world._state, world._cycles = int(ienv[loop.E_STATE]), int(ienv[loop.E_CYCLES])
+    world.last_collision = bool(ienv[loop.E_COLLISION])
+    world.agents = []
+    if wrapper is not None:
+        _belief_write_back(wrapper, bel)
+    if done < episodes:
+        raise RuntimeError(FILTER_ERROR)
+    return {
+        "discounted_return": returns[:, 0],
+        "return": returns[:, 1],
+        "success": (counts[:, 0] == 1) & (counts[:, 1] == 0),
+        "collisions": counts[:, 1],
+        "length": counts[:, 2],
+    }

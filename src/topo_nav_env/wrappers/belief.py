@@ -21,8 +21,9 @@ setting) and is given as per-robot pose indices in ``infos[agent]["sensor"]``; t
 (per-robot pose indices) is in ``infos[agent]["true_state"]``, for evaluation only. ``state()``
 passes through to the base env and is the true global state too.
 
-Sampling: one uniform ``u`` per robot and reading from the wrapper's own generator: ``u < noise``
-picks neighbour number ``floor(u / noise * degree)``, else the true node. The generator is
+Sampling: one uniform ``u`` per robot and reading from the wrapper's own generator (drawn in
+blocks, ``rng.random(1024)``, like the base env's): ``u < noise`` picks neighbour number
+``floor(u / noise * degree)``, else the true node (no draw at all without noise). The generator is
 ``np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0x5E,)))``: seeded from the
 constructor's ``seed``, and re-seeded from ``reset(seed=...)``. It is a stream separate from the base
 env's ``np_random``, so sensing never changes the base env's trajectories: with
@@ -61,6 +62,13 @@ Two exact representations:
   for the rest of the episode when the termination conditioning removes probability (the readings
   put the whole team at its goals but the episode goes on) or at the final step; this happens
   only near the goals.
+
+Every sum has a fixed order: products added left to right (`np.add.accumulate`, sequential by
+definition, where a matrix product or ``sum`` would leave the order to BLAS or to numpy's pairwise
+summation), repeated joint states merged in input order (`_merge`), totals added in index order.
+So the compiled learners (`cql_agents.fast`, ``backend="numba"``) run this sensor and filter
+bit for bit: `filter_tables` gives them the constant tables, `get_sim_state`/`set_sim_state`
+hand the sensor's stream and the belief over and back.
 
 A reading with zero likelihood under the belief (a mis-specified ``filter_noise``) never yields
 NaN: the wrapper warns once per instance and restarts the belief from the reading alone (uniform
@@ -185,6 +193,34 @@ def _product_factors(joint: np.ndarray, counts: tuple[int, ...]) -> list[np.ndar
     if not np.allclose(product, tensor, rtol=0, atol=1e-12):
         return None
     return marginals
+
+
+def _row_sums(values: np.ndarray) -> list[float]:
+    """Each row's total, added left to right (`np.add.accumulate` is sequential by definition,
+    `sum` is pairwise): the compiled backend repeats the same additions."""
+    return np.add.accumulate(values, axis=1)[:, -1].tolist()
+
+
+def _merge(states: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct `states` ascending, each with the sum of its `weights` added in input order
+    (what ``np.unique`` + ``np.bincount`` compute, with the order of the additions fixed: a
+    stable sort keeps each state's weights in input order, and `np.add.accumulate` along the
+    rows of a zero-padded table adds them left to right; the padding adds +0.0)."""
+    if states.size < 2:
+        return states, weights
+    order = np.argsort(states, kind="stable")
+    states, weights = states[order], weights[order]
+    first = np.empty(states.size, dtype=bool)
+    first[0] = True
+    np.not_equal(states[1:], states[:-1], out=first[1:])
+    if first.all():
+        return states, weights
+    starts = np.flatnonzero(first)
+    group = np.cumsum(first) - 1
+    column = np.arange(states.size) - starts[group]
+    table = np.zeros((starts.size, int(column.max()) + 1))
+    table[group, column] = weights
+    return states[starts], np.add.accumulate(table, axis=1)[:, -1]
 
 
 class _RobotTables:
@@ -337,6 +373,7 @@ class BeliefStateWrapper(BaseParallelWrapper):
                 "(motions is None, coupled dynamics or a non-product initial distribution)"
             )
         self.factored = can_factor if factored is None else bool(factored)
+        self._depth = 1
         if self.factored:
             self._setup_factored(world.map, sense)
 
@@ -351,6 +388,8 @@ class BeliefStateWrapper(BaseParallelWrapper):
         self._next_uniform = 0
         self._warned = False
         self._joint: tuple[np.ndarray, np.ndarray] | None = None
+        self._readings: tuple[int, ...] = ()
+        self._vals, self._sums = np.zeros((self._n, self._depth)), [1.0] * self._n
         self._mls = -1
 
     # ------------------------------------------------------------------ spaces
@@ -475,6 +514,154 @@ class BeliefStateWrapper(BaseParallelWrapper):
         the true pose stays in ``infos[agent]["true_state"]``, for evaluation only)."""
         return np.asarray(self._decode(self.most_likely_state), dtype=np.int64)
 
+    # ------------------------------------------------------------------ simulation state
+    @property
+    def sensor_rng(self) -> np.random.Generator:
+        """The sensor's own Generator (read in blocks of 1024 uniforms, see the module docs)."""
+        return self._rng
+
+    def get_sim_state(self) -> dict[str, Any]:
+        """What sensing and filtering carry from one step to the next, as plain values.
+
+        ``bit_generator`` (the sensor Generator's state), ``uniforms`` (its drawn but unread
+        uniforms, in order), ``readings`` (the last joint reading, per-robot poses), ``vals`` and
+        ``sums`` (the factored belief: (N, depth) unnormalised values on each robot's allowed
+        poses of its reading and their totals; None while the belief is joint), ``joint``
+        (``(states, probs)``, the joint belief's support ascending; None while factored), ``mls``
+        and ``warned``. `set_sim_state` restores it: the compiled learners
+        (`cql_agents.fast`) run the same sensor and filter outside Python and hand the wrapper
+        back exactly where they stopped. Arrays are copies."""
+        if self._mls < 0:
+            raise RuntimeError("no belief yet: call reset() first")
+        joint = self._joint
+        factored = joint is None
+        return {
+            "bit_generator": self._rng.bit_generator.state,
+            "uniforms": self._uniforms[self._next_uniform :],
+            "readings": tuple(self._readings),
+            "vals": np.array(self._vals, dtype=float) if factored else None,
+            "sums": list(self._sums) if factored else None,
+            "joint": None if factored else (joint[0].copy(), joint[1].copy()),
+            "mls": int(self._mls),
+            "warned": bool(self._warned),
+        }
+
+    def set_sim_state(self, state: dict[str, Any]) -> None:
+        """Continue from `state` (a `get_sim_state` value; the base env keeps its own state)."""
+        readings = tuple(int(r) for r in state["readings"])
+        if len(readings) != self._n:
+            raise ValueError(f"readings {readings} must hold one pose per robot ({self._n})")
+        if state["joint"] is None:
+            if not self.factored:
+                raise ValueError("this wrapper's filter is joint (factored=False): give 'joint'")
+            vals = np.array(state["vals"], dtype=float)
+            if vals.shape != (self._n, self._depth):
+                raise ValueError(f"vals has shape {vals.shape}, expected {(self._n, self._depth)}")
+            self._vals, self._sums = vals, [float(x) for x in state["sums"]]
+            self._joint = None
+        else:
+            states, probs = state["joint"]
+            self._joint = (np.array(states, dtype=np.intp), np.array(probs, dtype=float))
+        self._rng.bit_generator.state = state["bit_generator"]
+        self._uniforms, self._next_uniform = [float(u) for u in state["uniforms"]], 0
+        self._readings = readings
+        self._mls = int(state["mls"])
+        self._warned = bool(state["warned"])
+
+    def filter_tables(self) -> dict[str, Any]:
+        """The sensor's and the filter's constant tables as flat arrays (built once), for a
+        compiled copy of `step`/`reset` (`cql_agents.fast`); robot ``k``'s rows padded to the
+        largest robot:
+
+        - ``blocks``, and ``block_ptr``/``block_reading``/``block_row``/``block_base`` (the
+          factored filter's `_RobotTables` index as CSR: robot k, action a, previous reading r0
+          give entries ``block_ptr[i] .. block_ptr[i + 1] - 1`` for
+          ``i = block_base[k] + a * pose_counts[k] + r0``, new readings ascending, and their
+          block rows); stubs when the filter is joint;
+        - ``allowed[k, r, :allowed_count[k, r]]`` the poses a reading allows (ascending) and
+          ``likelihood[k, r, i]`` = ``O(r | allowed[k, r, i])``; ``near_terminal[k, r]``;
+          ``marginals[k]`` the factored prior;
+        - ``neighbours[k, q, :neighbour_count[k, q]]`` the readings noise picks from at pose q;
+        - ``terminal``, ``initial_states``/``initial_probs`` (the joint filter's prior), the pose
+          and action strides and counts, and the scalars ``depth``, ``factored``,
+          ``sensor_noise``, ``uniform_block``.
+        """
+        cached = getattr(self, "_filter_tables", None)
+        if cached is not None:
+            return cached
+        n, counts = self._n, self._counts
+        width = max(counts)
+        allowed = [[np.flatnonzero(lik[:, r]) for r in range(lik.shape[1])] for lik in self._lik]
+        depth = self._depth if self.factored else max(len(a) for per in allowed for a in per)
+        out: dict[str, Any] = {
+            "allowed": np.zeros((n, width, depth), dtype=np.int64),
+            "allowed_count": np.zeros((n, width), dtype=np.int64),
+            "likelihood": np.zeros((n, width, depth)),
+            "near_terminal": np.zeros((n, width), dtype=np.uint8),
+            "marginals": np.zeros((n, width)),
+        }
+        for k, (lik, per) in enumerate(zip(self._lik, allowed, strict=True)):
+            for r, a in enumerate(per):
+                out["allowed"][k, r, : len(a)] = a
+                out["allowed_count"][k, r] = len(a)
+                out["likelihood"][k, r, : len(a)] = lik[a, r]
+        degree = max(1, max(len(x) for per in self._noise_readings for x in per))
+        out["neighbours"] = np.zeros((n, width, degree), dtype=np.int64)
+        out["neighbour_count"] = np.zeros((n, width), dtype=np.int64)
+        for k, per in enumerate(self._noise_readings):
+            for q, near in enumerate(per):
+                out["neighbours"][k, q, : len(near)] = near
+                out["neighbour_count"][k, q] = len(near)
+        starts, rows, readings, base = [0], [], [], []
+        if self.factored:
+            for k, index in enumerate(self._index):
+                base.append(len(starts) - 1)
+                out["near_terminal"][k, : counts[k]] = self._near_terminal[k]
+                out["marginals"][k, : counts[k]] = self._marginals[k]
+                for per_action in index:
+                    for entries in per_action:
+                        for r1 in sorted(entries):
+                            readings.append(r1)
+                            rows.append(entries[r1])
+                        starts.append(len(rows))
+            blocks = self._blocks
+        else:
+            base = [0] * n
+            blocks = np.zeros((1, depth + 1, depth))
+        out["blocks"] = np.ascontiguousarray(blocks, dtype=np.float64)
+        out["block_ptr"] = np.array(starts, dtype=np.int64)
+        out["block_reading"] = np.array(readings or [0], dtype=np.int64)
+        out["block_row"] = np.array(rows or [0], dtype=np.int64)
+        out["block_base"] = np.array(base, dtype=np.int64)
+        out["terminal"] = self._terminal.astype(np.uint8)
+        initial = np.asarray(self._model.initial, dtype=float)
+        out["initial_states"] = np.flatnonzero(initial).astype(np.int64)
+        out["initial_probs"] = initial[out["initial_states"]]
+        out["pose_strides"] = np.array(self._strides, dtype=np.int64)
+        out["pose_counts"] = np.array(counts, dtype=np.int64)
+        out["action_strides"] = np.array(self._action_strides, dtype=np.int64)
+        out["action_counts"] = np.array(self._model.action_counts, dtype=np.int64)
+        out.update(
+            depth=depth,
+            factored=self.factored,
+            sensor_noise=self.sensor_noise,
+            uniform_block=_UNIFORM_BLOCK,
+        )
+        for value in out.values():
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+        self._filter_tables = out
+        return out
+
+    def outputs(self, infos: dict[str, dict]) -> tuple[dict[str, Any], dict[str, dict]]:
+        """The observations and infos of the current belief, as `reset`/`step` return them:
+        `infos` are the base env's infos of that call (updated in place with ``"sensor"`` and
+        ``"true_state"``), one observation per agent of `infos`."""
+        if self._mls < 0:
+            raise RuntimeError("no belief yet: call reset() first")
+        truth = self._decode(self._base.joint_state)
+        return self._outputs(infos, infos, self._readings, truth)
+
     def _dense_belief(self) -> np.ndarray:
         out = np.zeros(self._num_states)
         states, probs = self._joint if self._joint is not None else self._factored_joint()
@@ -482,11 +669,12 @@ class BeliefStateWrapper(BaseParallelWrapper):
         return out
 
     def _factored_joint(self) -> tuple[np.ndarray, np.ndarray]:
-        """The factored belief's support as sorted joint indices and their probabilities."""
+        """The factored belief's support as sorted joint indices and their probabilities (each
+        a product of the robots' normalised values, multiplied in robot order)."""
         states = probs = None
         for k, (table, r) in enumerate(zip(self._robots, self._readings, strict=True)):
             poses = table.allowed[r]
-            v = self._vals3[k, : len(poses), 0] / self._sums[k]
+            v = self._vals[k, : len(poses)] / self._sums[k]
             if states is None:
                 states, probs = poses, v
             else:
@@ -532,15 +720,14 @@ class BeliefStateWrapper(BaseParallelWrapper):
         vals = np.zeros((self._n, self._depth))
         for k, (t, r) in enumerate(zip(self._robots, reading, strict=True)):
             vals[k, : t.depth] = t.like[r]
-        return vals[:, :, None], vals.sum(axis=1).tolist()
+        return vals, _row_sums(vals)
 
     def _factored_reset(self, priors, reading) -> None:
         vals = np.zeros((self._n, self._depth))
         for k, (t, r) in enumerate(zip(self._robots, reading, strict=True)):
             allowed = t.allowed[r]
             vals[k, : len(allowed)] = t.lik[allowed, r] * priors[k][allowed]
-        sums = vals.sum(axis=1).tolist()
-        vals = vals[:, :, None]
+        sums = _row_sums(vals)
         if 0.0 in sums:
             self._warn_zero(reading)
             vals, sums = self._restart_vals(reading)
@@ -549,6 +736,9 @@ class BeliefStateWrapper(BaseParallelWrapper):
     def _factored_step(self, actions: dict, reading, terminated: bool) -> None:
         """Predict + correct every robot's belief with its own block (see `_RobotTables`).
 
+        ``post[k, i] = sum_j block_k[i, j] * vals[k, j]``, the products added in the order
+        ``j = 0, 1, ...`` (`np.add.accumulate` is a sequential sum by definition; a matrix product
+        would leave the order to BLAS), so that the compiled backend can repeat it bit for bit.
         The values are kept unnormalised (``self._sums`` is each robot's total) and rescaled only
         when a total falls below 1e-30; outputs divide by it."""
         rows = []
@@ -560,9 +750,10 @@ class BeliefStateWrapper(BaseParallelWrapper):
                 break
             rows.append(row)
         else:
-            post = np.matmul(self._blocks.take(rows, axis=0), self._vals3)  # (N, D + 1, 1)
+            products = self._blocks.take(rows, axis=0) * self._vals[:, None, :]  # (N, D + 1, D)
+            post = np.add.accumulate(products, axis=2)[:, :, -1]  # (N, D + 1)
             depth = self._depth
-            sums = post[:, depth, 0].tolist()
+            sums = post[:, depth].tolist()
             if 0.0 not in sums:
                 if min(sums) < 1e-30:
                     post = post / post[:, depth:]
@@ -573,10 +764,10 @@ class BeliefStateWrapper(BaseParallelWrapper):
         vals, sums = self._restart_vals(reading)
         self._finish_factored(vals, sums, reading, terminated)
 
-    def _finish_factored(self, vals3, sums, reading, terminated: bool | None) -> None:
-        """Store the posterior (``vals3``: (N, depth, 1), unnormalised, totals ``sums``), apply the
+    def _finish_factored(self, vals, sums, reading, terminated: bool | None) -> None:
+        """Store the posterior (``vals``: (N, depth), unnormalised, totals ``sums``), apply the
         termination conditioning and update the most likely state."""
-        self._vals3, self._sums, self._readings = vals3, sums, reading
+        self._vals, self._sums, self._readings = vals, sums, reading
         if terminated is not None:
             check = terminated
             if not check:  # could the whole team be at its goals? (a cheap per-reading test)
@@ -592,10 +783,10 @@ class BeliefStateWrapper(BaseParallelWrapper):
                     self._set_joint(states, probs, reading, terminated)
                     return
         mls = 0
-        for allowed, r, row, stride in zip(
-            self._allowed_lists, reading, vals3.argmax(axis=1).tolist(), self._strides, strict=True
+        for allowed, r, best, stride in zip(
+            self._allowed_lists, reading, vals.argmax(axis=1).tolist(), self._strides, strict=True
         ):
-            mls += allowed[r][row[0]] * stride
+            mls += allowed[r][best] * stride
         self._mls = mls
 
     # ------------------------------------------------------------------ joint filter
@@ -621,23 +812,24 @@ class BeliefStateWrapper(BaseParallelWrapper):
         if w.size == 0 or not w.any():
             self._warn_zero(reading)
             states, w = self._restart(reading, terminated)
-        self._set_joint(states, w, reading, terminated, reduce=True)
+        self._set_joint(states, w, reading, None)
 
-    def _set_joint(self, states, w, reading, terminated, reduce=False) -> None:
-        if terminated is not None and not reduce:
+    def _set_joint(self, states, w, reading, terminated: bool | None) -> None:
+        """The joint belief from weights `w` of `states` (in any order, repeats allowed): keep the
+        states agreeing with the termination flag (when given), add up repeated states
+        (`_merge`), drop zeros and normalise by the sequential total."""
+        if terminated is not None:
             keep = self._terminal[states] == terminated
             states, w = states[keep], w[keep]
             if not w.any():
                 self._warn_zero(reading)
                 states, w = self._restart(reading, terminated)
-            reduce = True
-        if reduce:
-            states, inverse = np.unique(states, return_inverse=True)
-            w = np.bincount(inverse, weights=w, minlength=states.size)
-            keep = w > 0
-            states, w = states[keep], w[keep]
-        w = w / w.sum()
+        states, w = _merge(states, w)
+        keep = w > 0
+        states, w = states[keep], w[keep]
+        w = w / np.add.accumulate(w)[-1]
         self._joint = (states, w)
+        self._readings = reading
         self._mls = int(states[int(np.argmax(w))])
 
     def _restart(self, reading, terminated: bool | None) -> tuple[np.ndarray, np.ndarray]:
