@@ -109,6 +109,19 @@ class Evaluation:
     mean_length: float
     return_standard_error: float = math.nan  # sample std of the returns (ddof=1) / sqrt(n)
 
+    @classmethod
+    def of_episodes(cls, returns, successes, collided, lengths) -> Evaluation:
+        """The summary of per-episode discounted returns, success and collision flags, lengths."""
+        episodes = len(returns)
+        return cls(
+            episodes,
+            float(np.mean(successes)),
+            float(np.mean(collided)),
+            float(np.mean(returns)),
+            float(np.mean(lengths)),
+            float(np.std(returns, ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.nan,
+        )
+
     def coordinated(self, optimal_value: float | None, success: float = 0.99, ratio: float = 0.98):
         """The benchmark criterion: success >= 99% and return >= 98% of V*(start)."""
         ok = self.success_rate >= success
@@ -117,18 +130,29 @@ class Evaluation:
         return ok
 
 
-def evaluate(policy, env, episodes: int = 200, seed: int = 0, gamma: float | None = None):
+def evaluate(
+    policy,
+    env,
+    episodes: int = 200,
+    seed: int = 0,
+    gamma: float | None = None,
+    reseed: bool = True,
+) -> Evaluation:
     """Run `episodes` episodes of ``policy.predict`` on the ParallelEnv `env`.
 
-    Episode ``i`` starts with ``env.reset(seed=seed + i)``, so policies evaluated with the same
-    `seed` face the same starts and random streams (common random numbers: under the belief
-    wrapper the sensor's draws too), and their returns can be compared episode by episode."""
+    Episode ``i`` starts with ``env.reset(seed=seed + i)`` (`reseed`), so policies evaluated
+    with the same `seed` face the same starts and random streams (common random numbers: under
+    the belief wrapper the sensor's draws too), and their returns can be compared episode by
+    episode. With ``reseed=False`` the first episode starts with ``env.reset(seed=seed)`` and the
+    others continue the streams (``env.reset()``), as `cql_agents.fast.evaluate_compiled` does."""
     model = getattr(env.unwrapped, "model", None)
     gamma = gamma if gamma is not None else (model.gamma if model is not None else 0.95)
-    successes = collided = 0
-    returns, lengths = [], []
+    returns, lengths, successes, collided = [], [], [], []
     for episode in range(episodes):
-        observations, infos = env.reset(seed=seed + episode)
+        if reseed or episode == 0:
+            observations, infos = env.reset(seed=seed + episode)
+        else:
+            observations, infos = env.reset()
         total, discount, steps, hit, reached = 0.0, 1.0, 0, False, False
         while env.agents:
             actions = policy.predict(observations)
@@ -138,15 +162,8 @@ def evaluate(policy, env, episodes: int = 200, seed: int = 0, gamma: float | Non
             steps += 1
             hit = hit or any(info.get("collision", False) for info in infos.values())
             reached = reached or all(terminations.values())
-        successes += reached and not hit
-        collided += hit
+        successes.append(reached and not hit)
+        collided.append(hit)
         returns.append(total)
         lengths.append(steps)
-    return Evaluation(
-        episodes,
-        successes / episodes,
-        collided / episodes,
-        float(np.mean(returns)),
-        float(np.mean(lengths)),
-        float(np.std(returns, ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.nan,
-    )
+    return Evaluation.of_episodes(returns, successes, collided, lengths)

@@ -174,7 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["local", "ray"], default="local")
     p.add_argument("--workers", type=_positive, help="local processes (default: all cores)")
     p.add_argument("--address", help="Ray cluster address (--backend ray)")
-    p.add_argument("--learner-backend", choices=["python", "numba"], default="python")
+    p.add_argument(
+        "--learner-backend",
+        choices=["python", "numba"],
+        default=None,
+        help="tabular learners' backend (default: per world; numba for maze-belief, else python)",
+    )
     p.add_argument("--no-plot", action="store_true", help="skip the PNGs")
     _add_run_options(p)
 

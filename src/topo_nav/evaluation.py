@@ -4,7 +4,10 @@ Every ``eval_interval`` steps the greedy (`predict`) policy plays ``eval_episode
 a fresh copy of the world (episode ``i`` seeded ``EVAL_SEED + i``); the first step at which
 `Evaluation.coordinated(V*)` holds (success >= 99%, discounted return >= 98% of V*) is the run's
 steps to coordination. The final evaluation plays ``final_episodes`` episodes (``FINAL_SEED +
-i``). Their time is counted apart from the training time.
+i``). Their time is counted apart from the training time. Runs on the compiled backend are
+evaluated compiled too (`cql_agents.fast.evaluate_compiled`, seconds for thousands of episodes):
+their episodes start from one seeded reset and continue the streams (``reseed=False`` in
+`cql_agents.metrics.evaluate`), and their reference planners play episodes drawn the same way.
 
 Under sensor noise (the belief worlds) no policy reaches V*: the reference is then the planners
 of `registry.reference_policies` (Q*-MLS, QMDP), evaluated on the same episodes as the learner.
@@ -27,13 +30,18 @@ EVAL_SEED, FINAL_SEED = 10_000, 20_000
 REFERENCE_SHARE = 0.95  # of Q*-MLS's return: the belief worlds' target
 
 
+def compiled(settings: dict) -> bool:
+    """Whether the run's evaluations are compiled (runs on the compiled backend)."""
+    return settings["backend"] == "numba"
+
+
 @functools.lru_cache(maxsize=16)
-def _planner_results(env: str, env_options: tuple, episodes: int, seed: int) -> dict:
+def _planner_results(env: str, env_options: tuple, episodes: int, seed: int, reseed: bool) -> dict:
     """The reference planners' evaluations of world `env` (cached: every run of a sweep
     evaluates on the same episodes)."""
     world = registry.make_env_fn(env, dict(env_options))()
     return {
-        name: asdict(evaluate(policy, world, episodes=episodes, seed=seed))
+        name: asdict(evaluate(policy, world, episodes=episodes, seed=seed, reseed=reseed))
         for name, policy in registry.reference_policies(world).items()
     }
 
@@ -41,11 +49,22 @@ def _planner_results(env: str, env_options: tuple, episodes: int, seed: int) -> 
 def reference_results(env: str, env_options: dict, settings: dict) -> dict[str, dict]:
     """``{"eval": ..., "final": ...}``: the reference planners' evaluations on the periodic and
     on the final evaluation's episodes (each ``{}`` on a world without reference planners)."""
-    frozen = tuple(sorted(env_options.items()))
+    frozen, reseed = tuple(sorted(env_options.items())), not compiled(settings)
     return {
-        "eval": _planner_results(env, frozen, settings["eval_episodes"], EVAL_SEED),
-        "final": _planner_results(env, frozen, settings["final_episodes"], FINAL_SEED),
+        "eval": _planner_results(env, frozen, settings["eval_episodes"], EVAL_SEED, reseed),
+        "final": _planner_results(env, frozen, settings["final_episodes"], FINAL_SEED, reseed),
     }
+
+
+def _evaluate(policy: Any, env: Any, episodes: int, seed: int, settings: dict) -> Evaluation:
+    if not compiled(settings):
+        return evaluate(policy, env, episodes=episodes, seed=seed)
+    from cql_agents.fast import evaluate_compiled  # the [fast] extra: numba
+
+    out = evaluate_compiled(policy, env, episodes, seed)
+    return Evaluation.of_episodes(
+        out["discounted_return"], out["success"], out["collisions"] > 0, out["length"]
+    )
 
 
 class Evaluator:
@@ -91,7 +110,9 @@ class Evaluator:
     def periodic(self, step: int, policy: Any) -> None:
         """Evaluate `policy` at `step` on the periodic episodes and record its row."""
         tick = time.perf_counter()
-        result = evaluate(policy, self.env, episodes=self.settings["eval_episodes"], seed=EVAL_SEED)
+        result = _evaluate(
+            policy, self.env, self.settings["eval_episodes"], EVAL_SEED, self.settings
+        )
         self.time += time.perf_counter() - tick
         self.rows[step] = row = self.row(result)
         if self.steps_to_coordination is None and result.coordinated(self.v_star):
@@ -102,8 +123,8 @@ class Evaluator:
     def final(self, policy: Any) -> Evaluation:
         """Evaluate `policy` on the final evaluation's episodes."""
         tick = time.perf_counter()
-        result = evaluate(
-            policy, self.env, episodes=self.settings["final_episodes"], seed=FINAL_SEED
+        result = _evaluate(
+            policy, self.env, self.settings["final_episodes"], FINAL_SEED, self.settings
         )
         self.time += time.perf_counter() - tick
         return result

@@ -179,14 +179,15 @@ def test_the_worlds_import_neither_the_learners_nor_the_application():
 
 
 def test_the_application_imports_its_own_modules_at_the_top():
-    """Function-level imports in topo_nav are for optional dependencies (matplotlib, SB3, Ray)
-    only: one of the three packages imported inside a function would hide a cycle."""
+    """Function-level imports in topo_nav are for optional dependencies (matplotlib, SB3, Ray,
+    numba) only: one of the three packages imported inside a function would hide a cycle."""
     found = [
         f"{module} -> {target}"
         for module in MODULES
         if _package(module) == "topo_nav"
         for target, _ in imports(module, functions_only=True)
-        if target != "cql_agents.sb3"  # the [sb3] extra: it imports stable-baselines3 and torch
+        # the [sb3] extra imports stable-baselines3 and torch, the [fast] extra numba
+        if target not in ("cql_agents.sb3", "cql_agents.fast")
     ]
     assert found == []
 
