@@ -139,3 +139,22 @@ class HystereticConfig(TabularConfig):
 
     def learner_kwargs(self) -> dict[str, Any]:
         return {"beta": self.beta}
+
+
+# Named settings for when the defaults' trade-off is the wrong one (measured: README, "The
+# paper's experiments"). The defaults meet the maze targets; on the grids their policy is less
+# steady after coordinating. "steady-grids" (the grid-tuned settings of the first version) keeps
+# the grid policy coordinated once it is (grid 2x2: 19 of 20 seeds never below 97% success
+# afterwards) and its coordination probability ends near 1, but learns the maze far slower.
+PRESETS: dict[str, dict[str, Any]] = {
+    "steady-grids": {
+        "q_init": 20.0,
+        "omega": 0.8,
+        "explore_start": 1.0,
+        "explore_scale": 10.0,
+        "explore_power": 1.0,
+        "temperature_power": 0.5,
+        "epsilon_c": 0.5,
+        "replay": 0,
+    },
+}

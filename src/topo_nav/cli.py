@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from cql_agents.config import PRESETS
 from cql_agents.metrics import evaluate
 from topo_nav import plots, registry
 from topo_nav.episode import OptimalPolicy, play
@@ -83,6 +84,12 @@ def parse_assignment(text: str) -> tuple[str, Any]:
 
 def _add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="named CQL hyperparameters (cql_agents.config.PRESETS); "
+        "--set overrides single ones",
+    )
+    parser.add_argument(
         "--set",
         dest="sets",
         metavar="KEY=VALUE",
@@ -102,7 +109,7 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _options(args: argparse.Namespace) -> dict:
-    options = dict(args.sets)
+    options = {**PRESETS.get(getattr(args, "preset", None) or "", {}), **dict(args.sets)}
     for name in ("eval_interval", "eval_episodes", "final_episodes", "log_interval"):
         if getattr(args, name, None) is not None:
             options[name] = getattr(args, name)

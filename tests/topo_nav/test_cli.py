@@ -98,6 +98,18 @@ def test_train_set_hyperparameter_and_topo_maps(tmp_path, capsys):
     assert "independent-q on topo" in out
 
 
+def test_train_with_a_preset_and_an_override(tmp_path, capsys):
+    code, out, err = run(
+        capsys, "train", "--env", "grid-2x2", "--steps", "500", "--out", tmp_path / "p",
+        "--preset", "steady-grids", "--set", "omega=0.7", "--no-progress", *TINY,
+    )  # fmt: skip
+    assert code == 0, err
+    saved = json.loads((tmp_path / "p/summary.json").read_text())["hyperparameters"]
+    assert saved["omega"] == 0.7 and saved["q_init"] == 20.0 and saved["replay"] == 0
+    code, out, err = run(capsys, "train", "--preset", "nope", "--out", tmp_path / "x")
+    assert code != 0 and "invalid choice: 'nope'" in err
+
+
 def test_eval(trained, capsys):
     code, out, err = run(capsys, "eval", trained, "--episodes", "5")
     assert code == 0, err
