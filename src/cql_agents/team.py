@@ -9,7 +9,6 @@ learner and add their own hyperparameters.
 from __future__ import annotations
 
 import json
-import sys
 import time
 import zipfile
 from collections.abc import Callable
@@ -36,6 +35,7 @@ from cql_agents.learners import (
     TabularLearner,
 )
 from cql_agents.metrics import IntervalStats, Logger, optimal_action_mask
+from cql_agents.progress import ProgressLine
 from cql_agents.streams import UniformStream
 
 BACKENDS = ("python", "numba")
@@ -358,7 +358,7 @@ class TabularTeam:
             self._episode_return, self._episodes, self._cumulative = 0.0, 0, 0.0
         observations, infos = self._observations, self._infos
         stats, start, tick = IntervalStats(), time.perf_counter(), time.perf_counter()
-        progress = _Progress(total_timesteps) if progress_bar else None
+        progress = ProgressLine(total_timesteps) if progress_bar else None
         optimal = self._optimal
         learners, num_learners = self.learners, len(self.learners)
         decide, update, joint_index = self._decide, self._update, adapter.joint_index
@@ -507,20 +507,6 @@ def _json_default(value: Any) -> Any:
     if isinstance(value, np.floating):
         return float(value)
     raise TypeError(f"cannot save {type(value).__name__}")
-
-
-class _Progress:
-    """A dependency-free progress line on stderr."""
-
-    def __init__(self, total: int) -> None:
-        self.total, self.start = total, time.perf_counter()
-
-    def update(self, step: int) -> None:
-        rate = step / max(time.perf_counter() - self.start, 1e-9)
-        print(f"\r{step:,} steps  {rate:,.0f} steps/s", end="", file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        print(file=sys.stderr)
 
 
 # ---------------------------------------------------------------------- the algorithms

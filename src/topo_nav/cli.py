@@ -86,8 +86,7 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preset",
         choices=sorted(PRESETS),
-        help="named CQL hyperparameters (cql_agents.config.PRESETS); "
-        "--set overrides single ones",
+        help="named CQL hyperparameters (cql_agents.config.PRESETS); --set overrides single ones",
     )
     parser.add_argument(
         "--set",

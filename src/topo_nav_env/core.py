@@ -28,7 +28,7 @@ from topo_nav_env.render import ansi_frame, rgb_frame
 _INT_TYPES = frozenset(
     {int, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64}
 )
-_UNIFORM_BLOCK = 1024
+UNIFORM_BLOCK = 1024  # uniforms drawn from np_random per refill of the step buffer
 _MODEL_CACHE: dict[tuple, TabularModel] = {}
 _MODEL_CACHE_SIZE = 8
 
@@ -275,7 +275,7 @@ class TeamNavEnv(ParallelEnv):
     def _uniform(self) -> float:
         i = self._next_uniform
         if i == len(self._uniforms):
-            self._uniforms = self.np_random.random(_UNIFORM_BLOCK).tolist()
+            self._uniforms = self.np_random.random(UNIFORM_BLOCK).tolist()
             i = 0
         self._next_uniform = i + 1
         return self._uniforms[i]
@@ -346,7 +346,7 @@ class TeamNavEnv(ParallelEnv):
         row = self._rows[key] or self._tables.row(key)
         i = self._next_uniform
         if i == len(self._uniforms):
-            self._uniforms, i = self.np_random.random(_UNIFORM_BLOCK).tolist(), 0
+            self._uniforms, i = self.np_random.random(UNIFORM_BLOCK).tolist(), 0
         self._next_uniform = i + 1
         width = len(row) >> 1
         state, reward, collision, terminated, obs = row[

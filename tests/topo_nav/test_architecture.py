@@ -20,15 +20,9 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[2] / "src"
 PACKAGES = ("topo_nav_env", "cql_agents", "topo_nav")
 
-# Known violations in src/cql_agents/fast/, which is being rewritten; all of them are to be removed
-# by the compiled-backend contract. The tests fail when one of them is gone, so the lists shrink.
-ALLOWED_CYCLE_EDGES = {
-    ("cql_agents.fast.state", "cql_agents.team"),  # a function-level import of team._Progress
-}
-ALLOWED_PRIVATE = {
-    ("cql_agents.fast.state", "cql_agents.team", "_Progress"),
-    ("cql_agents.fast.state", "topo_nav_env.core", "_UNIFORM_BLOCK"),
-}
+# Known violations, each to be removed (none left); the tests fail when a listed one is gone.
+ALLOWED_CYCLE_EDGES: set[tuple[str, str]] = set()
+ALLOWED_PRIVATE: set[tuple[str, str, str]] = set()
 
 
 def _modules() -> dict[str, Path]:

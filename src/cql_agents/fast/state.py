@@ -36,14 +36,11 @@ import numpy as np
 from cql_agents import learners as L
 from cql_agents.fast import loop
 from cql_agents.metrics import IntervalStats, optimal_action_mask
+from cql_agents.progress import ProgressLine
 from cql_agents.replay import COLUMNS, DTYPES
 from cql_agents.schedules import Epsilon, PowerDecay, StepSize
 from cql_agents.streams import BLOCK
-
-try:
-    from topo_nav_env.core import _UNIFORM_BLOCK as ENV_BLOCK
-except ImportError:  # pragma: no cover
-    ENV_BLOCK = 1024
+from topo_nav_env.core import UNIFORM_BLOCK as ENV_BLOCK
 
 ALGORITHM_CODES: dict[type, int] = {
     L.CoordinatedQLearner: loop.CQL,
@@ -618,7 +615,6 @@ def learn_compiled(
     progress_bar: bool = False,
 ):
     """`TabularTeam.learn` with the loop compiled; the same results, returns `team`."""
-    from cql_agents.team import _Progress
 
     world, wrapper = check_env(team)
     env = team.env  # the world, or the belief wrapper around it
@@ -663,7 +659,7 @@ def learn_compiled(
     max_rows = min(chunk, total_timesteps) // log_interval + 1
     irows = np.zeros((max_rows, loop.NUM_ACC), dtype=np.int64)
     frows = np.zeros((max_rows, loop.NUM_FACC))
-    progress = _Progress(total_timesteps) if progress_bar else None
+    progress = ProgressLine(total_timesteps) if progress_bar else None
     a = arrays
     sched, scratch = _team_schedules(team, algo), _scratch(team, arrays, iparams)
     start = tick = time.perf_counter()
