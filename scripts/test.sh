@@ -5,4 +5,5 @@ cd "$(dirname "$0")/.."
 source scripts/setup.sh "dev,sb3,fast,plot,ray"
 ruff check src tests benchmarks examples
 ruff format --check src tests benchmarks examples
+mypy  # reads [tool.mypy] in pyproject.toml: src/
 python -m pytest -q "$@"

@@ -219,14 +219,14 @@ class EnvAdapter:
 
     # ------------------------------------------------------------------ state keys
     def _bare_world(self) -> bool:
-        from_world = self.model is not None and self.env is self.env.unwrapped
-        return from_world and all(
-            _integer_values(self.env.observation_space(a)) is not None
-            and np.array_equal(
-                _integer_values(self.env.observation_space(a))[1], self.model.pose_counts
-            )
-            for a in self.agents
-        )
+        model = self.model
+        if model is None or self.env is not self.env.unwrapped:
+            return False
+        for a in self.agents:
+            values = _integer_values(self.env.observation_space(a))
+            if values is None or not np.array_equal(values[1], model.pose_counts):
+                return False
+        return True
 
     def _implements_state(self) -> bool:
         """Whether some layer of the env defines `state()` (pass-through wrappers do not count)."""
@@ -248,7 +248,9 @@ class EnvAdapter:
     def _make_keys(self) -> list:
         """One key function per agent ("observation") or one for the team (the others)."""
         if self.keyed_by == "model":
-            return [_DenseKey(np.zeros(self.model.num_robots), np.array(self.model.pose_counts))]
+            model = self.model
+            assert model is not None  # keyed_by "model" means an exact model (`_bare_world`)
+            return [_DenseKey(np.zeros(model.num_robots), np.array(model.pose_counts))]
         if self.keyed_by == "state_fn":
             return [_HashedKey()]
         if self.keyed_by == "state":
@@ -266,8 +268,8 @@ class EnvAdapter:
             single = self._dense(spaces[0])
             if single is not None:
                 return [_SharedKey(single)]
-        parts = [_integer_values(space) for space in spaces]
-        if all(p is not None for p in parts):
+        parts = [p for p in map(_integer_values, spaces) if p is not None]
+        if len(parts) == len(spaces):
             low = np.concatenate([p[0] for p in parts])
             sizes = np.concatenate([p[1] for p in parts])
             if np.prod(sizes.astype(float)) <= MAX_DENSE_STATES:
@@ -324,19 +326,22 @@ class EnvAdapter:
         if state is not None:
             return key(state)
         if self.keyed_by == "state_fn":
+            assert self.state_fn is not None  # keyed_by is "state_fn" only when one is given
             return key(self.state_fn(self.env))
         if self.keyed_by == "state":
             return key(self.env.state())
+        if self.keyed_by == "observation":
+            raise ValueError("state_key='observation' keys every agent on its own: use keys()")
+        if observations is None:
+            raise ValueError(f"a state key of {self.keyed_by!r} needs the observations")
         if self.keyed_by == "model":
             for agent in self.agents:
                 if agent in observations:
                     return key(_observation_part(observations[agent]))
             raise ValueError("observations are empty: the state key needs some agent's")
-        if self.keyed_by == "observation":
-            raise ValueError("state_key='observation' keys every agent on its own: use keys()")
         if len(observations) < len(self.agents) and not isinstance(key, _SharedKey):
             return self._key_with_absent_agents(observations)
-        values = [
+        values: list[Any] = [  # None for an absent agent
             _observation_part(observations[a]) if a in observations else None for a in self.agents
         ]
         if isinstance(key, _DenseKey):

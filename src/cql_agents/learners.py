@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from itertools import chain, repeat
 from operator import itemgetter
 
@@ -101,7 +102,7 @@ class TabularLearner:
         return [max(group(row)) for group in self._groups]
 
     # ------------------------------------------------------------------ acting
-    def act(self, s: int, allowed: list[int] | None = None, explore: bool = True) -> int:
+    def act(self, s: int, allowed: Sequence[int] | None = None, explore: bool = True) -> int:
         """Own action in state `s` (an index into this robot's Discrete space)."""
         if allowed is None:
             allowed = range(self.num_own)
@@ -153,6 +154,7 @@ class TabularLearner:
     def _replay(self, s: int, joint: int, reward: float, s2: int, terminated: bool) -> None:
         """Keep the transition, then learn again from `replay` kept ones (counts unchanged)."""
         buffer = self.buffer
+        assert buffer is not None  # there is a buffer whenever `replay` is set (__init__)
         buffer.add(s, joint, reward, s2, terminated)
         states, joints, rewards, states2, ends = (
             buffer.s,

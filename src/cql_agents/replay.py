@@ -64,7 +64,7 @@ class ReplayBuffer:
         return [(((i & MASK) * WEYL) & MASK) * size >> 32 for i in range(d, d + k)]
 
     def tables(self) -> dict[str, np.ndarray]:
-        out = {
+        out: dict[str, np.ndarray] = {
             f"replay_{name}": np.array(getattr(self, name), dtype=dtype)
             for name, dtype in zip(COLUMNS, DTYPES, strict=True)
         }

@@ -201,7 +201,10 @@ class TabularTeam:
         if live is not None and len(live) < len(observations):
             observations = {a: o for a, o in observations.items() if a in live}
         if self.central:
-            joint = self.learners[0].act(keys[0], self._joint_allowed(observations, infos), explore)
+            key = keys[0]
+            if key is None:
+                raise ValueError("no agent has an observation: CentralQ's state key needs one")
+            joint = self.learners[0].act(key, self._joint_allowed(observations, infos), explore)
             own = self.adapter.own_actions(joint)
             return {
                 a: own[i] + starts[i]
@@ -213,7 +216,7 @@ class TabularTeam:
             self.adapter.agents, self.learners, starts, keys, strict=True
         ):
             obs = observations.get(agent, _ABSENT)
-            if obs is _ABSENT:
+            if obs is _ABSENT or key is None:  # (a key is None only for an absent agent)
                 continue
             allowed = self._allowed(agent, observations, infos)
             actions[agent] = learner.act(key, allowed, explore) + start
@@ -272,11 +275,13 @@ class TabularTeam:
         terminations: dict,
     ) -> None:
         if self.central:
+            key, next_key = keys[0], next_keys[0]
+            if key is None:
+                raise ValueError("no agent has an observation: CentralQ's state key needs one")
             reward = next(iter(rewards.values()))
-            next_key = next_keys[0]
             ended = any(terminations.values()) or next_key is None
             self.learners[0].observe(
-                keys[0], joint, reward, keys[0] if next_key is None else next_key, ended
+                key, joint, reward, key if next_key is None else next_key, ended
             )
             return
         for agent, learner, key, next_key in zip(
@@ -363,6 +368,7 @@ class TabularTeam:
         learners, num_learners = self.learners, len(self.learners)
         decide, update, joint_index = self._decide, self._update, adapter.joint_index
         world = env.unwrapped  # the exact model's true state: ground truth for the metric only
+        keys_of: Callable[[dict], list[int | None]]
         if adapter.keyed_by == "model":  # the joint pose every robot observes is the world's state
 
             def keys_of(_observations: dict) -> list[int | None]:
@@ -447,7 +453,9 @@ class TabularTeam:
             for name, table in learner.tables().items():
                 arrays[f"robot{k}/{name}"] = table
         with open(path, "wb") as handle:
-            np.savez_compressed(handle, **arrays)
+            # mypy matches **arrays against savez_compressed's `allow_pickle: bool` keyword; the
+            # names here are "meta" and "robot<k>/<table>", never "allow_pickle"
+            np.savez_compressed(handle, **arrays)  # type: ignore[arg-type]
 
     @classmethod
     def load(cls, path: str | Path, env: Any, **overrides) -> TabularTeam:

@@ -25,12 +25,13 @@ from typing import Any
 
 from cql_agents.metrics import Evaluation, evaluate
 from topo_nav import registry
+from topo_nav.spec import RunSettings
 
 EVAL_SEED, FINAL_SEED = 10_000, 20_000
 REFERENCE_SHARE = 0.95  # of Q*-MLS's return: the belief worlds' target
 
 
-def compiled(settings: dict) -> bool:
+def compiled(settings: RunSettings) -> bool:
     """Whether the run's evaluations are compiled (runs on the compiled backend)."""
     return settings["backend"] == "numba"
 
@@ -46,7 +47,7 @@ def _planner_results(env: str, env_options: tuple, episodes: int, seed: int, res
     }
 
 
-def reference_results(env: str, env_options: dict, settings: dict) -> dict[str, dict]:
+def reference_results(env: str, env_options: dict, settings: RunSettings) -> dict[str, dict]:
     """``{"eval": ..., "final": ...}``: the reference planners' evaluations on the periodic and
     on the final evaluation's episodes (each ``{}`` on a world without reference planners)."""
     frozen, reseed = tuple(sorted(env_options.items())), not compiled(settings)
@@ -56,7 +57,7 @@ def reference_results(env: str, env_options: dict, settings: dict) -> dict[str, 
     }
 
 
-def _evaluate(policy: Any, env: Any, episodes: int, seed: int, settings: dict) -> Evaluation:
+def _evaluate(policy: Any, env: Any, episodes: int, seed: int, settings: RunSettings) -> Evaluation:
     if not compiled(settings):
         return evaluate(policy, env, episodes=episodes, seed=seed)
     from cql_agents.fast import evaluate_compiled  # the [fast] extra: numba
@@ -76,7 +77,7 @@ class Evaluator:
     """
 
     def __init__(
-        self, env: Any, v_star: float | None, settings: dict, references: dict[str, dict]
+        self, env: Any, v_star: float | None, settings: RunSettings, references: dict[str, dict]
     ) -> None:
         self.env, self.v_star, self.settings = env, v_star, settings
         self._references = references

@@ -137,9 +137,9 @@ def _plot_curves(world: str, runs: dict, path: Path) -> Path:
         _steps_axis(ax)
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
-        if column == REFERENCE_PANEL[0]:
-            for (name, value), style in zip(references.items(), ("--", ":"), strict=True):
-                ax.axhline(value, color="black", linestyle=style, linewidth=1, label=name)
+        if column == REFERENCE_PANEL[0] and references is not None:  # (its panel needs them)
+            for (name, value), dashes in zip(references.items(), ("--", ":"), strict=True):
+                ax.axhline(value, color="black", linestyle=dashes, linewidth=1, label=name)
             ax.axhline(0.95, color="grey", linewidth=0.8, label="95% of Q*-MLS (target)")
         low, high = ax.get_ylim()
         if column == "eval_return_ratio" and (low < -1 or high > 1.2):

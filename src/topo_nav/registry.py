@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cql_agents.team import ALGORITHMS
+from cql_agents.team import ALGORITHMS, TabularTeam
 from topo_nav_env import grid_v0, maze_v0, topo_v0
 from topo_nav_env.planners import QMDP, QStarMLS
 from topo_nav_env.solve import optimal_q
@@ -213,7 +213,7 @@ def algo_entry(name: str) -> AlgoEntry:
     return ALGOS[name]
 
 
-def tabular_class(name: str) -> type:
+def tabular_class(name: str) -> type[TabularTeam]:
     return ALGORITHMS[name]
 
 

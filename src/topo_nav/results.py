@@ -163,7 +163,9 @@ def table_row(algo: str, steps: int, runs: Runs) -> dict:
         row["at_reference"] = sum(r >= REFERENCE_SHARE for r in shares)
         row["steps_to_reference"] = float(np.median(reached))  # inf: most seeds never
         row["reached_reference"] = sum(not math.isinf(r) for r in reached)
-        refs = summaries[0].references["final"]
+        first = summaries[0].references
+        assert first is not None  # every summary has references (checked above)
+        refs = first["final"]
         row["qmdp_ratio"] = (
             refs["qmdp"]["mean_discounted_return"] / refs["q_mls"]["mean_discounted_return"]
         )
@@ -186,7 +188,8 @@ REFERENCE_HEADER = (
 def compare_table(groups: dict[tuple[str, int], Runs]) -> str:
     """A markdown table, one row per (algo, budget); under sensor noise a second table against
     the reference planners (Q*-MLS, QMDP) evaluated on the same episodes."""
-    lines, reference_lines = [HEADER], []
+    lines: list[str] = [HEADER]
+    reference_lines: list[str] = []
     for (algo, steps), runs in groups.items():
         r = table_row(algo, steps, runs)
         lines.append(

@@ -64,7 +64,7 @@ def prepare_run_dir(run_dir: Path) -> None:
     (run_dir / SUMMARY).unlink(missing_ok=True)
 
 
-def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
+def _write_atomic(path: Path, write: Callable[[Path], object]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     write(tmp)
     os.replace(tmp, path)

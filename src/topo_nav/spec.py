@@ -17,7 +17,7 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypedDict
 
 from topo_nav import registry
 
@@ -42,7 +42,8 @@ class RunSpec:
     algo: str
     seed: int
     steps: int
-    options: tuple = field(default=())
+    # a dict is accepted too: `__post_init__` turns either into sorted (key, value) pairs
+    options: tuple | dict = field(default=())
 
     def __post_init__(self) -> None:
         registry.env_entry(self.env)
@@ -101,7 +102,17 @@ def _int_option(run: dict, key: str, default: int) -> int:
     return value
 
 
-def run_settings(spec: RunSpec) -> dict:
+class RunSettings(TypedDict):
+    """The run options of a spec, defaults filled in (`run_settings`)."""
+
+    backend: str
+    log_interval: int
+    eval_interval: int
+    eval_episodes: int
+    final_episodes: int
+
+
+def run_settings(spec: RunSpec) -> RunSettings:
     """The run options of `spec` with their defaults filled in."""
     _, run, _ = registry.split_options(spec.options_dict)
     default_log = max(1, spec.steps // 100)
@@ -117,16 +128,19 @@ def run_settings(spec: RunSpec) -> dict:
             f"eval_interval ({eval_interval}) must be a positive multiple of log_interval "
             f"({log_interval})"
         )
-    settings = {
-        "backend": str(run.get("backend", "python")),
-        "log_interval": log_interval,
-        "eval_interval": eval_interval,
-        "eval_episodes": _int_option(run, "eval_episodes", 20),
-        "final_episodes": _int_option(run, "final_episodes", 100),
-    }
+    settings = RunSettings(
+        backend=str(run.get("backend", "python")),
+        log_interval=log_interval,
+        eval_interval=eval_interval,
+        eval_episodes=_int_option(run, "eval_episodes", 20),
+        final_episodes=_int_option(run, "final_episodes", 100),
+    )
     if settings["backend"] not in ("python", "numba"):
         raise ValueError(f"backend must be python or numba, got {settings['backend']!r}")
-    for key in ("eval_episodes", "final_episodes"):
-        if settings[key] < 1:
-            raise ValueError(f"{key} must be >= 1, got {settings[key]}")
+    for key, count in (
+        ("eval_episodes", settings["eval_episodes"]),
+        ("final_episodes", settings["final_episodes"]),
+    ):
+        if count < 1:
+            raise ValueError(f"{key} must be >= 1, got {count}")
     return settings

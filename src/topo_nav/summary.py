@@ -11,7 +11,7 @@ import json
 from dataclasses import dataclass, fields
 from typing import Any
 
-from topo_nav.spec import RunSpec
+from topo_nav.spec import RunSettings, RunSpec
 
 TIME_FIELDS = ("wall_time", "train_time", "eval_time", "steps_per_second", "finished_at")
 # keys that runs written before the reference planners do not have
@@ -57,7 +57,7 @@ class RunSummary:
     spec: RunSpec
     family: str
     hyperparameters: dict[str, Any]
-    settings: dict[str, Any]
+    settings: RunSettings
     versions: dict[str, str | None]
     machine: dict[str, Any]
     optimal_value: float | None
@@ -110,7 +110,7 @@ class RunSummary:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunSummary:
         """The summary of a ``summary.json``'s contents (a KeyError names a missing key)."""
-        values = {
+        values: dict[str, Any] = {
             f.name: data.get(f.name) if f.name in _LATER_KEYS else data[f.name]
             for f in fields(cls)
             if f.name != "spec"

@@ -22,7 +22,7 @@ from typing import Any
 
 from topo_nav import registry
 from topo_nav.evaluation import Evaluator
-from topo_nav.spec import RunSpec
+from topo_nav.spec import RunSettings, RunSpec
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ def train_tabular(
     evaluator: Evaluator,
     run_dir: Path,
     *,
-    settings: dict,
+    settings: RunSettings,
     hyper: dict,
     progress_bar: bool = False,
 ) -> Training:
@@ -97,7 +97,7 @@ def train_sb3(
     evaluator: Evaluator,
     run_dir: Path,
     *,
-    settings: dict,
+    settings: RunSettings,
     hyper: dict,
     progress_bar: bool = False,
 ) -> Training:

@@ -198,7 +198,7 @@ class TeamNavEnv(ParallelEnv):
     - ``render_mode``: None, "human" (prints text), "ansi" or "rgb_array".
     """
 
-    metadata = {
+    metadata: dict[str, Any] = {
         "name": "topo_nav_base",
         "render_modes": ["human", "ansi", "rgb_array"],
         "render_fps": 4,
@@ -232,13 +232,15 @@ class TeamNavEnv(ParallelEnv):
         self.agents: list[str] = []
         pose_counts = np.asarray(self.model.pose_counts, dtype=np.int64)
         self._observation_space = gymnasium.spaces.MultiDiscrete(pose_counts)
-        self._action_space = gymnasium.spaces.Discrete(self.world.motion.num_actions)
+        self._action_space: gymnasium.spaces.Discrete[np.int64] = gymnasium.spaces.Discrete(
+            self.world.motion.num_actions
+        )
         self.state_space = gymnasium.spaces.Box(0, pose_counts - 1, shape=(n,), dtype=np.int64)
 
         strides = np.cumprod((1,) + self.model.action_counts[::-1])[-2::-1]
         num_actions = self.model.num_joint_actions
         self._action_tables = [
-            (agent, {a: int(a * stride) for a in range(self._action_space.n)})
+            (agent, {a: int(a * stride) for a in range(int(self._action_space.n))})
             for agent, stride in zip(self.possible_agents, strides, strict=True)
         ]
         self._num_joint_actions = num_actions

@@ -19,6 +19,7 @@ import string
 from collections import deque
 from collections.abc import Hashable, Iterable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 COMPASS = ("N", "S", "E", "W")
 _COMPASS_STEP = {"N": (-1, 0), "S": (1, 0), "E": (0, 1), "W": (0, -1)}
@@ -85,13 +86,13 @@ class TopologicalMap:
         """Breadth-first move counts from `node` (``None`` where unreachable)."""
         dist: list[int | None] = [None] * self.num_nodes
         dist[node] = 0
-        queue = deque([node])
+        queue = deque([(node, 0)])  # (node, its distance)
         while queue:
-            here = queue.popleft()
+            here, steps = queue.popleft()
             for there in self.edges[here].values():
                 if dist[there] is None:
-                    dist[there] = dist[here] + 1
-                    queue.append(there)
+                    dist[there] = steps + 1
+                    queue.append((there, steps + 1))
         return dist
 
     # ------------------------------------------------------------------ builders
@@ -142,9 +143,9 @@ class TopologicalMap:
         if not cells:
             raise ValueError("the ASCII map has no free cell")
         index = {cell: i for i, cell in enumerate(cells)}
-        edges = []
+        edges: list[Mapping[Hashable, int]] = []
         for r, c in cells:
-            out = {}
+            out: dict[Hashable, int] = {}
             for label in COMPASS:
                 dr, dc = _COMPASS_STEP[label]
                 target = index.get((r + dr, c + dc))
@@ -173,7 +174,7 @@ class TopologicalMap:
                 neighbours.setdefault(other, set()).add(node)
         names = _sorted_names(neighbours)
         index = {name: i for i, name in enumerate(names)}
-        edges = tuple(
+        edges: tuple[Mapping[Hashable, int], ...] = tuple(
             {k: index[other] for k, other in enumerate(_sorted_names(neighbours[name]))}
             for name in names
         )
@@ -186,8 +187,9 @@ class TopologicalMap:
 
 
 def _sorted_names(names: Iterable[Hashable]) -> list[Hashable]:
-    names = list(names)
+    # Any: node names need not be comparable with each other; sorted() finds out (TypeError)
+    items: list[Any] = list(names)
     try:
-        return sorted(names)
+        return sorted(items)
     except TypeError:
-        return sorted(names, key=repr)
+        return sorted(items, key=repr)

@@ -130,6 +130,7 @@ class TabularModel:
 
     @cached_property
     def _factor_matrices(self) -> list[np.ndarray]:
+        assert self.motions is not None  # read by the factored `expected_next` only
         return [m.matrix() for m in self.motions]
 
     @cached_property

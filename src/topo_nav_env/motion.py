@@ -16,6 +16,7 @@ row has the same width). Three families, with the paper's numbers as defaults:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,4 +160,8 @@ def graph(world: TopologicalMap, success_prob: float = 0.9) -> MotionModel:
     return MotionModel("graph", next_pose, prob, np.arange(world.num_nodes), names)
 
 
-MOTIONS = {"compass": compass, "oriented": oriented, "graph": graph}
+MOTIONS: dict[str, Callable[..., MotionModel]] = {
+    "compass": compass,
+    "oriented": oriented,
+    "graph": graph,
+}

@@ -118,8 +118,8 @@ class _BeliefPlanner:
         self.model = model
         agents = list(wrapper.possible_agents)
         decoded = np.asarray(model.decode_actions(np.arange(model.num_joint_actions)))
-        decoded = decoded.reshape(model.num_joint_actions, len(agents)).tolist()
-        self._joint_actions = [dict(zip(agents, row, strict=True)) for row in decoded]
+        rows = decoded.reshape(model.num_joint_actions, len(agents)).tolist()
+        self._joint_actions = [dict(zip(agents, row, strict=True)) for row in rows]
         self._strides = np.asarray(
             [int(np.prod(model.pose_counts[k + 1 :])) for k in range(len(agents))], dtype=np.int64
         )

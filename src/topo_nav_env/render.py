@@ -48,6 +48,7 @@ def ansi_frame(
             f"{world.names[node]!s:>8} {marks.get(node, '.')}" for node in range(world.num_nodes)
         ]
     else:
+        assert world.shape is not None  # grid maps carry their shape with their cells
         rows, cols = world.shape
         grid = [["#"] * cols for _ in range(rows)]
         for node, (r, c) in enumerate(world.cells):
@@ -61,6 +62,7 @@ def ansi_frame(
 def _node_boxes(world: TopologicalMap) -> tuple[np.ndarray, tuple[int, int]]:
     """Top-left pixel of each node's box and the image size."""
     if world.cells is not None:
+        assert world.shape is not None  # grid maps carry their shape with their cells
         return np.asarray(world.cells) * CELL, (world.shape[0] * CELL, world.shape[1] * CELL)
     n = world.num_nodes
     radius = max(2.0 * CELL, n * CELL / np.pi)

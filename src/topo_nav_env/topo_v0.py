@@ -89,15 +89,15 @@ class raw_env(TeamNavEnv):
         super().__init__(**kwargs)
 
     def _build_world(self) -> World:
-        topology = self.topology
-        if (self.starts is None) != (self.goals is None):
+        topology, starts, given_goals = self.topology, self.starts, self.goals
+        if (starts is None) != (given_goals is None):
             raise ValueError("give both starts and goals, or neither (to use the map's letters)")
-        if self.starts is None:
+        if starts is None or given_goals is None:  # (both, after the check above)
             goals = lettered_goals(topology)
             start_nodes = tuple(topology.starts[r] for r in range(len(goals)))
         else:
-            start_nodes = tuple(topology.resolve(s) for s in self.starts)
-            goals = tuple(topology.resolve(g) for g in self.goals)
+            start_nodes = tuple(topology.resolve(s) for s in starts)
+            goals = tuple(topology.resolve(g) for g in given_goals)
         if self.motion_kind == "oriented":
             headings = self.start_headings or ("N",) * len(start_nodes)
             motion = MOTIONS["oriented"](topology)

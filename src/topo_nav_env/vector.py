@@ -49,12 +49,14 @@ class VectorTeamEnv:
         self.cycles[:] = 0
         return self.states.copy()
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Step every copy by its joint action index (shape (num_envs,)) or per-robot actions
         (shape (num_envs, num_robots)). Returns states, rewards, terminated, truncated, info."""
         actions = np.asarray(actions)
         if actions.ndim == 2:
-            actions = self.model.encode_actions(actions)
+            actions = np.asarray(self.model.encode_actions(actions))  # an array for 2-D input
         if actions.shape != (self.num_envs,):
             raise ValueError(
                 f"actions must have shape ({self.num_envs},) or ({self.num_envs}, "

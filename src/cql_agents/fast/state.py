@@ -77,10 +77,12 @@ def schedule_tables(explore, temperature, step, epsilon) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- the env
-_ENV_TABLES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+# (head, outcomes, rewards, initial): head and outcomes are four views each of a record buffer
+EnvTables = tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...], np.ndarray, np.ndarray]
+_ENV_TABLES: weakref.WeakKeyDictionary[Any, EnvTables] = weakref.WeakKeyDictionary()
 
 
-def env_tables(model) -> tuple[np.ndarray, ...]:
+def env_tables(model) -> EnvTables:
     """The model as `TeamNavEnv.step` and `reset` read it: ``(head, outcomes, rewards, initial)``.
 
     Per row ``s * J + a`` the outcomes of positive probability come first (in the model's order)
@@ -112,7 +114,7 @@ def env_tables(model) -> tuple[np.ndarray, ...]:
     flags = take(model.next_collisions).astype(np.uint8) * loop.F_COLLISION
     flags |= np.asarray(model.terminal, dtype=np.uint8)[next_states] * loop.F_TERMINAL
     wide = len(rewards) > 2**16  # then 24-byte records with a 4-byte index
-    values = (cdf, next_states, index.reshape(cdf.shape), flags)
+    values: tuple[np.ndarray, ...] = (cdf, next_states, index.reshape(cdf.shape), flags)
     outcomes = _outcome_views(_aligned((*cdf.shape, 24 if wide else 16)), wide)
     head = _outcome_views(_aligned((len(cdf), 24 if wide else 16)), wide)
     for full, first, value in zip(outcomes, head, values, strict=True):
@@ -723,6 +725,7 @@ def _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, be
     world._state, world._cycles = state, int(ienv[loop.E_CYCLES])
     world.last_collision = bool(ienv[loop.E_COLLISION])
     world.agents = world.possible_agents[:]
+    infos: dict[str, dict[str, Any]]
     if ienv[loop.E_RESET]:
         infos = {agent: {} for agent in world.agents}
     else:

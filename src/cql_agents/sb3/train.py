@@ -22,13 +22,13 @@ import numpy as np
 import torch
 from stable_baselines3 import A2C, DQN, PPO
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from cql_agents.sb3.central import CentralEnv, central_observation, joint_to_actions
 from cql_agents.sb3.encoders import AgentCodec
 from cql_agents.sb3.vec_env import SharedVecEnv, shared_row
 
-ALGOS = {"PPO": PPO, "A2C": A2C, "DQN": DQN}
+ALGOS: dict[str, type[PPO] | type[A2C] | type[DQN]] = {"PPO": PPO, "A2C": A2C, "DQN": DQN}
 MODES = ("shared", "central")
 DEFAULT_POLICY_KWARGS: dict[str, Any] = {"net_arch": [64, 64]}
 DEFAULT_ALGO_KWARGS: dict[str, dict[str, Any]] = {
@@ -141,6 +141,7 @@ def make_vec_env(
     env_fn: Callable[[], Any], mode: str, n_envs: int = 4, encoder: Any = None, seed: int = 0
 ):
     """The SB3 VecEnv of `mode`: a `SharedVecEnv`, or a `DummyVecEnv` of `CentralEnv` copies."""
+    venv: VecEnv
     if mode == "shared":
         venv = SharedVecEnv(env_fn, n_envs=n_envs, encoder=encoder)
     elif mode == "central":
@@ -207,7 +208,7 @@ def train_sb3(
         "MlpPolicy", venv, policy_kwargs=net, seed=seed, verbose=verbose, device="cpu", **kwargs
     )
     policy = SB3Policy(model, algo, mode, codec)
-    if on_every is not None:
+    if on_every is not None and every is not None:  # (given together, checked above)
         periodic = _Every(every, per_step, lambda steps: on_every(steps, policy))
         callback = periodic if callback is None else [callback, periodic]
     model.learn(total_timesteps=int(total_timesteps) * per_step, callback=callback)

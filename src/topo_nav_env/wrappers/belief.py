@@ -255,8 +255,8 @@ class _RobotTables:
         blocks: list[np.ndarray] = []
         self.index: list[list[dict[int, int]]] = []
         total = 0
-        for a in range(motion.num_actions):
-            move = matrix[:, a, :]
+        for action in range(motion.num_actions):
+            move = matrix[:, action, :]
             # (r0, r1) pairs with a nonzero block: r1 readable at a pose reachable from allowed[r0]
             reach = (possible.T @ (move > 0)) > 0  # [r0, q]
             r0s, r1s = np.nonzero(reach.astype(float) @ possible > 0)
@@ -405,11 +405,11 @@ class BeliefStateWrapper(BaseParallelWrapper):
     def _decode(self, state: int) -> tuple[int, ...]:
         poses = self._poses_cache.get(state)
         if poses is None:
-            poses, rest = [], state
+            decoded, rest = [], state
             for stride in self._strides:
                 pose, rest = divmod(rest, stride)
-                poses.append(pose)
-            poses = self._poses_cache[state] = tuple(poses)
+                decoded.append(pose)
+            poses = self._poses_cache[state] = tuple(decoded)
         return poses
 
     def _sense(self, poses: tuple[int, ...]) -> tuple[int, ...]:
@@ -443,7 +443,7 @@ class BeliefStateWrapper(BaseParallelWrapper):
         state = self._base.joint_state
         truth = self._decode(state)
         reading = self._sense(truth)
-        chosen = bool(options) and "state" in options
+        chosen = options is not None and "state" in options
         if self.factored:
             self._joint = None
             priors = []
@@ -541,7 +541,7 @@ class BeliefStateWrapper(BaseParallelWrapper):
             "readings": tuple(self._readings),
             "vals": np.array(self._vals, dtype=float) if factored else None,
             "sums": list(self._sums) if factored else None,
-            "joint": None if factored else (joint[0].copy(), joint[1].copy()),
+            "joint": None if joint is None else (joint[0].copy(), joint[1].copy()),
             "mls": int(self._mls),
             "warned": bool(self._warned),
         }
@@ -608,8 +608,8 @@ class BeliefStateWrapper(BaseParallelWrapper):
         degree = max(1, max(len(x) for per in self._noise_readings for x in per))
         out["neighbours"] = np.zeros((n, width, degree), dtype=np.int64)
         out["neighbour_count"] = np.zeros((n, width), dtype=np.int64)
-        for k, per in enumerate(self._noise_readings):
-            for q, near in enumerate(per):
+        for k, readings_at in enumerate(self._noise_readings):
+            for q, near in enumerate(readings_at):
                 out["neighbours"][k, q, : len(near)] = near
                 out["neighbour_count"][k, q] = len(near)
         starts, rows, readings, base = [0], [], [], []
@@ -671,15 +671,14 @@ class BeliefStateWrapper(BaseParallelWrapper):
     def _factored_joint(self) -> tuple[np.ndarray, np.ndarray]:
         """The factored belief's support as sorted joint indices and their probabilities (each
         a product of the robots' normalised values, multiplied in robot order)."""
-        states = probs = None
+        factors = []
         for k, (table, r) in enumerate(zip(self._robots, self._readings, strict=True)):
             poses = table.allowed[r]
-            v = self._vals[k, : len(poses)] / self._sums[k]
-            if states is None:
-                states, probs = poses, v
-            else:
-                states = (states[:, None] * self._counts[k] + poses[None, :]).ravel()
-                probs = (probs[:, None] * v[None, :]).ravel()
+            factors.append((poses, self._vals[k, : len(poses)] / self._sums[k]))
+        states, probs = factors[0]
+        for k, (poses, v) in enumerate(factors[1:], start=1):
+            states = (states[:, None] * self._counts[k] + poses[None, :]).ravel()
+            probs = (probs[:, None] * v[None, :]).ravel()
         return states, probs
 
     # ------------------------------------------------------------------ factored filter
@@ -714,7 +713,10 @@ class BeliefStateWrapper(BaseParallelWrapper):
             mine = np.zeros(self._counts[k], dtype=bool)
             mine[terminal_poses[:, k]] = True
             self._near_terminal.append([bool(mine[a].any()) for a in t.allowed])
-        self._marginals = _product_factors(self._model.initial, self._counts)
+        marginals = _product_factors(self._model.initial, self._counts)
+        if marginals is None:  # unreachable: `_factorable` checked that the prior is a product
+            raise ValueError("the env's initial distribution is not a product of per-robot ones")
+        self._marginals = marginals
 
     def _restart_vals(self, reading) -> tuple[np.ndarray, list[float]]:
         vals = np.zeros((self._n, self._depth))
@@ -798,6 +800,8 @@ class BeliefStateWrapper(BaseParallelWrapper):
         return lik
 
     def _joint_step(self, joint_action: int, reading, terminated: bool) -> None:
+        if self._joint is None:
+            raise RuntimeError("no joint belief yet: call reset() first")
         src, probs = self._joint
         succ = self._model.next_states[src, joint_action].ravel()
         w = (self._model.next_probs[src, joint_action] * probs[:, None]).ravel()
