@@ -7,8 +7,9 @@
 For every noise level each algorithm trains `seeds` runs of `steps` steps on ``maze-belief``
 (compiled backend) through the same run machinery as ``topo-nav bench`` (resumable: finished runs
 in ``out`` are read back), and its final `predict` policy plays `episodes` evaluation episodes.
-Q*-MLS and QMDP play the same episodes (episode i reseeded with a fixed seed + i: the same starts,
-outcome draws and sensor errors for every policy). Printed per noise level: each planner's mean
+Q*-MLS and QMDP play episodes drawn the same way (the runs are compiled, so their evaluations
+start from one seeded reset and continue the streams: the same first episode, independent ones
+after). Printed per noise level: each planner's mean
 return ± SE and, per learner, the mean over seeds of its return, of its return / Q*-MLS's and the
 number of seeds at >= 95% of Q*-MLS. The plot shows the return against noise.
 """
@@ -104,7 +105,7 @@ def main() -> None:
             )
     print(
         "\nplanners: mean ± SE over the evaluation episodes; learners: mean over seeds ± SE over "
-        "seeds, each seed evaluated on the planners' episodes"
+        "seeds (each seed's evaluation: episodes drawn like the planners')"
     )
 
     if args.plot:
