@@ -13,6 +13,8 @@ import pytest
 
 pytest.importorskip("numba")
 
+from equality import assert_same  # noqa: E402
+
 from cql_agents import ALGORITHMS, CQL, CentralQ, IndependentQ  # noqa: E402
 from topo_nav_env import grid_v0, maze_v0, topo_v0  # noqa: E402
 from topo_nav_env.solve import value_iteration  # noqa: E402
@@ -64,24 +66,6 @@ def snapshot(team) -> dict:
         "rows": [{k: v for k, v in r.items() if k not in TIMING} for r in team.logger.records],
         "counters": (team.num_timesteps, team._episodes, team._cumulative, team._episode_return),
     }
-
-
-def assert_same(a, b, path="") -> None:
-    if isinstance(a, dict):
-        assert a.keys() == b.keys(), path
-        for key in a:
-            assert_same(a[key], b[key], f"{path}/{key}")
-    elif isinstance(a, list | tuple):
-        assert len(a) == len(b), f"{path}: {len(a)} != {len(b)}"
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            assert_same(x, y, f"{path}[{i}]")
-    elif isinstance(a, np.ndarray):
-        assert a.shape == b.shape and a.dtype == b.dtype, path
-        assert np.array_equal(a, b), f"{path}: differs at {np.argwhere(a != b)[:3].tolist()}"
-    elif isinstance(a, float) and math.isnan(a):
-        assert isinstance(b, float) and math.isnan(b), path
-    else:
-        assert a == b and type(a) is type(b), f"{path}: {a!r} != {b!r}"
 
 
 # ---------------------------------------------------------------------- the filter, step by step
