@@ -380,6 +380,36 @@ class TeamNavEnv(ParallelEnv):
         """The current joint state index in the model."""
         return self._state
 
+    def observation_of(self, state: int) -> np.ndarray:
+        """The joint pose every robot observes in joint state `state` (read-only)."""
+        return self._observation(state)
+
+    def get_sim_state(self) -> dict[str, Any]:
+        """What the simulation carries from one step to the next, as plain values: ``uniforms``
+        (drawn from ``np_random`` but unread, in order), ``state`` (joint index), ``cycles``,
+        ``last_collision`` and ``agents``. `set_sim_state` restores it; ``np_random`` itself is
+        the Generator the compiled learners (`cql_agents.fast`) draw from directly."""
+        return {
+            "uniforms": self._uniforms[self._next_uniform :],
+            "state": int(self._state),
+            "cycles": int(self._cycles),
+            "last_collision": bool(self.last_collision),
+            "agents": list(self.agents),
+        }
+
+    def set_sim_state(self, state: dict[str, Any]) -> None:
+        """Continue from `state` (a `get_sim_state` value)."""
+        joint = int(state["state"])
+        if not 0 <= joint < self.model.num_states:
+            raise ValueError(f"state {joint} is outside 0..{self.model.num_states - 1}")
+        unknown = [a for a in state["agents"] if a not in self.possible_agents]
+        if unknown:
+            raise ValueError(f"unknown agents {unknown}; agents are {self.possible_agents}")
+        self._uniforms, self._next_uniform = [float(u) for u in state["uniforms"]], 0
+        self._state, self._cycles = joint, int(state["cycles"])
+        self.last_collision = bool(state["last_collision"])
+        self.agents = list(state["agents"])
+
     def _frame_args(self) -> tuple:
         poses = self.model.decode(self._state)
         motion = self.world.motion

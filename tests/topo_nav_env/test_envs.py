@@ -455,3 +455,26 @@ def test_topo_explicit_starts_on_an_ascii_map_and_motions():
     )
     assert env.unwrapped.model.pose_counts == (24, 24)
     assert env.unwrapped.model.decode(env.unwrapped.model.start_state) == (0, 20)  # facing N
+
+
+def test_sim_state_round_trip_continues_the_same_trajectory():
+    """`get_sim_state`/`set_sim_state` (the compiled backend's contract): a second instance set to
+    the first's state, with the same Generator state, steps exactly as the first does."""
+    first, second = maze_v0.parallel_env(), maze_v0.parallel_env()
+    first.reset(seed=3)
+    second.reset(seed=99)
+    rng = np.random.default_rng(0)
+    for _ in range(7):
+        first.step({a: int(rng.integers(3)) for a in first.agents})
+    second.set_sim_state(first.get_sim_state())
+    second.np_random.bit_generator.state = first.np_random.bit_generator.state
+    for _ in range(50):
+        if not first.agents:
+            break
+        actions = {a: int(rng.integers(3)) for a in first.agents}
+        a, b = first.step(actions), second.step(actions)
+        assert first.joint_state == second.joint_state and a[1] == b[1] and a[4] == b[4]
+    with pytest.raises(ValueError, match="state 99999 is outside"):
+        second.set_sim_state({**first.get_sim_state(), "state": 99999})
+    with pytest.raises(ValueError, match="unknown agents"):
+        second.set_sim_state({**first.get_sim_state(), "agents": ["robot_7"]})

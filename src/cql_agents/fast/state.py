@@ -638,13 +638,7 @@ def learn_compiled(
     fparams, iparams = _params(team, algo, team._optimal is not None, log_interval, world, arrays)
     tables = env_tables(model)
     optimal = np.ascontiguousarray(team._optimal, dtype=np.bool_)
-    rest = world._uniforms[world._next_uniform :]
-    env_buf = np.zeros(max(ENV_BLOCK, len(rest)))
-    env_buf[: len(rest)] = rest
-    ienv = np.array(
-        [0, len(rest), world._state, world._cycles, int(bool(world.last_collision)), 0],
-        dtype=np.int64,
-    )
+    env_buf, ienv = _env_arrays(world, reset=False)
     btab, sensor_rng, bel = _belief_arrays(wrapper, model, fparams, iparams)
     acc = np.zeros(loop.NUM_ACC, dtype=np.int64)
     acc[loop.A_TOTAL_EPISODES] = team._episodes
@@ -712,6 +706,33 @@ def learn_compiled(
     return team
 
 
+def _env_arrays(world, reset: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The world's simulation state (`TeamNavEnv.get_sim_state`) as the kernel's env buffer and
+    integer state; `reset`: the episode has just been reset (no collision yet)."""
+    sim = world.get_sim_state()
+    rest = sim["uniforms"]
+    env_buf = np.zeros(max(ENV_BLOCK, len(rest)))
+    env_buf[: len(rest)] = rest
+    collision = 0 if reset else int(sim["last_collision"])
+    ienv = np.array(
+        [0, len(rest), sim["state"], sim["cycles"], collision, int(reset)], dtype=np.int64
+    )
+    return env_buf, ienv
+
+
+def _env_write_back(world, env_buf, ienv, agents) -> None:
+    """The kernel's env state back into the world (`TeamNavEnv.set_sim_state`)."""
+    world.set_sim_state(
+        {
+            "uniforms": env_buf[ienv[loop.E_POS] : ienv[loop.E_LEN]].tolist(),
+            "state": int(ienv[loop.E_STATE]),
+            "cycles": int(ienv[loop.E_CYCLES]),
+            "last_collision": bool(ienv[loop.E_COLLISION]),
+            "agents": list(agents),
+        }
+    )
+
+
 def _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, bel) -> None:
     unpack(team, algo, arrays)
     team.num_timesteps = int(acc[loop.A_TIMESTEPS])
@@ -719,19 +740,15 @@ def _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, be
     team._cumulative = float(facc[loop.G_CUMULATIVE])
     team._episode_return = float(facc[loop.G_EPISODE_RETURN])
     team._last_keys = None
-    world._uniforms = env_buf[ienv[loop.E_POS] : ienv[loop.E_LEN]].tolist()
-    world._next_uniform = 0
+    _env_write_back(world, env_buf, ienv, world.possible_agents)
     state = int(ienv[loop.E_STATE])
-    world._state, world._cycles = state, int(ienv[loop.E_CYCLES])
-    world.last_collision = bool(ienv[loop.E_COLLISION])
-    world.agents = world.possible_agents[:]
     infos: dict[str, dict[str, Any]]
     if ienv[loop.E_RESET]:
         infos = {agent: {} for agent in world.agents}
     else:
         infos = {agent: {"collision": world.last_collision} for agent in world.agents}
     if wrapper is None:
-        team._observations = dict.fromkeys(world.agents, world._observation(state))
+        team._observations = dict.fromkeys(world.agents, world.observation_of(state))
         team._infos = infos
     else:
         _belief_write_back(wrapper, bel)
@@ -815,10 +832,7 @@ def evaluate_compiled(team, env, episodes: int, seed: int | None, gamma: float |
     fparams, iparams = _params(team, algo, False, 1, world, arrays)
     fparams[loop.F_GAMMA] = gamma
     rngs, sbuf, spos = stream_arrays(team._predict_streams, max(int(iparams[loop.I_K]), 1))
-    rest = world._uniforms[world._next_uniform :]
-    env_buf = np.zeros(max(ENV_BLOCK, len(rest)))
-    env_buf[: len(rest)] = rest
-    ienv = np.array([0, len(rest), world._state, world._cycles, 0, 1], dtype=np.int64)
+    env_buf, ienv = _env_arrays(world, reset=True)
     btab, sensor_rng, bel = _belief_arrays(wrapper, model, fparams, iparams)
     returns = np.zeros((episodes, 2))
     counts = np.zeros((episodes, 3), dtype=np.int64)
@@ -834,11 +848,7 @@ def evaluate_compiled(team, env, episodes: int, seed: int | None, gamma: float |
     _set_streams(team._predict_streams, sbuf, spos)
     for learner in team.learners:
         learner.explored = False
-    world._uniforms = env_buf[ienv[loop.E_POS] : ienv[loop.E_LEN]].tolist()
-    world._next_uniform = 0
-    world._state, world._cycles = int(ienv[loop.E_STATE]), int(ienv[loop.E_CYCLES])
-    world.last_collision = bool(ienv[loop.E_COLLISION])
-    world.agents = []
+    _env_write_back(world, env_buf, ienv, [])
     if wrapper is not None:
         _belief_write_back(wrapper, bel)
     if done < episodes:
