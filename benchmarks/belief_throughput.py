@@ -91,7 +91,7 @@ def compiled_throughput(args) -> None:
         ),
     }
     for team in teams.values():
-        team._optimal = optimal  # value iteration once, outside the timings
+        team.training.optimal = optimal  # value iteration once, outside the timings
         team.learn(1_000)  # warm-up: the kernel compiled or loaded from numba's cache
     walls: dict[str, list[float]] = {name: [] for name in teams}
     cpus: dict[str, list[float]] = {name: [] for name in teams}

@@ -40,7 +40,7 @@ from cql_agents import {name} as cls
 from cql_agents.metrics import optimal_action_mask
 from topo_nav_env import maze_v0
 team = cls(maze_v0.parallel_env(), seed=0, backend="numba")
-team._optimal = optimal_action_mask(team.env.model)  # not part of the compile time
+team.training.optimal = optimal_action_mask(team.env.model)  # not part of the compile time
 times = []
 for _ in range(2):  # the first call compiles (or loads) the kernel, the second does not
     start = time.perf_counter()
@@ -96,7 +96,7 @@ def main() -> None:
         teams = {}
         for backend in ("python", "numba"):
             team = cls(maze_v0.parallel_env(), seed=0, backend=backend, **settings)
-            team._optimal = optimal  # value iteration once, outside the timings
+            team.training.optimal = optimal  # value iteration once, outside the timings
             team.learn(1_000)  # warm-up (and, for numba, the kernel load)
             teams[backend] = team
         row["python_wall"], row["python_cpu"] = rates(

@@ -12,7 +12,7 @@ import json
 import time
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,24 @@ from cql_agents.streams import UniformStream
 
 BACKENDS = ("python", "numba")
 _ABSENT = object()  # marks an agent without an observation
+
+
+@dataclass
+class TrainingState:
+    """What `learn` carries from one call to the next, on either backend (the compiled one reads
+    and writes it too): the env's last observations and infos, whether it needs a (seeded)
+    reset, the episode and reward counters, the optimal-action mask of the metric (None until
+    the first `learn` on an env with an exact model) and the keys of an `act` awaiting its
+    `observe`."""
+
+    observations: dict = field(default_factory=dict)
+    infos: dict = field(default_factory=dict)
+    needs_reset: bool = True
+    episodes: int = 0
+    episode_return: float = 0.0
+    cumulative: float = 0.0
+    optimal: np.ndarray | None = None
+    pending_keys: list[int | None] | None = None
 
 
 class TabularTeam:
@@ -126,20 +144,18 @@ class TabularTeam:
         self.backend = backend
         self.seed = seed
         seeds = np.random.SeedSequence(seed).spawn(1 + 2 * len(self.adapter.agents))
-        self._env_seed = int(seeds[0].generate_state(1)[0])
+        self.env_seed = int(seeds[0].generate_state(1)[0])
         self.learners = [
             self._make_learner(k, np.random.default_rng(seeds[1 + 2 * k]))
             for k in range(1 if self.central else len(self.adapter.agents))
         ]
-        self._predict_streams = [
+        self.predict_streams = [
             UniformStream(np.random.default_rng(seeds[2 + 2 * k]))
             for k in range(len(self.learners))
         ]
         self.num_timesteps = 0
         self.logger = Logger()
-        self._optimal: np.ndarray | None = None
-        self._last_keys: list[int | None] | None = None
-        self._env_needs_reset = True
+        self.training = TrainingState()
 
     @property
     def hyperparameters(self) -> dict[str, Any]:
@@ -246,8 +262,8 @@ class TabularTeam:
 
         Keys come from `observations` (so a loop may step another instance of the same world),
         except with ``state_key="state"`` or a `state_fn`, read from the team's env."""
-        self._last_keys = self._keys_of(observations)
-        return self._decide(self._last_keys, observations, infos, explore=True)
+        self.training.pending_keys = self._keys_of(observations)
+        return self._decide(self.training.pending_keys, observations, infos, explore=True)
 
     def observe(
         self,
@@ -259,12 +275,12 @@ class TabularTeam:
         truncations: dict,
     ) -> None:
         """Learn from one transition (truncation bootstraps, termination does not)."""
-        keys = self._last_keys
+        keys = self.training.pending_keys
         if keys is None:
             keys = self._keys_of(observations)
         next_keys = self._keys_of(next_observations)
         self._update(keys, self.adapter.joint_index(actions), rewards, next_keys, terminations)
-        self._last_keys = None
+        self.training.pending_keys = None
 
     def _update(
         self,
@@ -326,7 +342,7 @@ class TabularTeam:
             keys = self._keys_of(observations)
         streams = [learner.stream for learner in self.learners]
         if deterministic:
-            for learner, stream in zip(self.learners, self._predict_streams, strict=True):
+            for learner, stream in zip(self.learners, self.predict_streams, strict=True):
                 learner.stream = stream
         try:
             return self._decide(keys, observations, None, explore=not deterministic)
@@ -354,17 +370,21 @@ class TabularTeam:
 
             return learn_compiled(self, total_timesteps, callback, log_interval, progress_bar)
         model = self.adapter.model
-        if self._optimal is None and model is not None:
-            self._optimal = optimal_action_mask(model)
+        if self.training.optimal is None and model is not None:
+            self.training.optimal = optimal_action_mask(model)
         env, adapter = self.env, self.adapter
-        if self._env_needs_reset:
-            self._observations, self._infos = env.reset(seed=self._env_seed)
-            self._env_needs_reset = False
-            self._episode_return, self._episodes, self._cumulative = 0.0, 0, 0.0
-        observations, infos = self._observations, self._infos
+        if self.training.needs_reset:
+            self.training.observations, self.training.infos = env.reset(seed=self.env_seed)
+            self.training.needs_reset = False
+            self.training.episode_return, self.training.episodes, self.training.cumulative = (
+                0.0,
+                0,
+                0.0,
+            )
+        observations, infos = self.training.observations, self.training.infos
         stats, start, tick = IntervalStats(), time.perf_counter(), time.perf_counter()
         progress = ProgressLine(total_timesteps) if progress_bar else None
-        optimal = self._optimal
+        optimal = self.training.optimal
         learners, num_learners = self.learners, len(self.learners)
         decide, update, joint_index = self._decide, self._update, adapter.joint_index
         world = env.unwrapped  # the exact model's true state: ground truth for the metric only
@@ -377,7 +397,9 @@ class TabularTeam:
         else:
             keys_of = self._keys_of
         keys = keys_of(observations)
-        self._last_keys = None  # `learn` keys transitions itself; a custom loop's `act` is void
+        self.training.pending_keys = (
+            None  # `learn` keys transitions itself; a custom loop's `act` is void
+        )
         for _ in range(total_timesteps):
             actions = decide(keys, observations, infos, True, env.agents)
             stats.decisions += num_learners
@@ -394,8 +416,8 @@ class TabularTeam:
             update(keys, joint, rewards, next_keys, terminations)
             keys = next_keys
             reward = next(iter(rewards.values()))
-            self._episode_return += reward
-            self._cumulative += reward
+            self.training.episode_return += reward
+            self.training.cumulative += reward
             stats.steps += 1
             for info in infos.values():
                 if info.get("collision", False):
@@ -404,31 +426,31 @@ class TabularTeam:
             observations = next_observations
             self.num_timesteps += 1
             if not env.agents:
-                stats.returns_sum += self._episode_return
+                stats.returns_sum += self.training.episode_return
                 stats.episodes += 1
-                self._episodes += 1
-                self._episode_return = 0.0
+                self.training.episodes += 1
+                self.training.episode_return = 0.0
                 observations, infos = env.reset()
                 keys = keys_of(observations)
             if self.num_timesteps % log_interval == 0:
                 now = time.perf_counter()
-                row = self._log_row(stats, now - start, stats.steps / max(now - tick, 1e-9))
+                row = self.log_row(stats, now - start, stats.steps / max(now - tick, 1e-9))
                 stats, tick = IntervalStats(), now
                 if progress:
                     progress.update(self.num_timesteps)
                 if callback is not None and callback(row) is False:
                     break
-        self._observations, self._infos = observations, infos
+        self.training.observations, self.training.infos = observations, infos
         if progress:
             progress.close()
         return self
 
-    def _log_row(self, stats: IntervalStats, wall: float, rate: float) -> dict:
+    def log_row(self, stats: IntervalStats, wall: float, rate: float) -> dict:
         row = {
             "step": self.num_timesteps,
-            "episodes": self._episodes,
-            "cumulative_reward": self._cumulative,
-            **stats.row(self._optimal is not None),
+            "episodes": self.training.episodes,
+            "cumulative_reward": self.training.cumulative,
+            **stats.row(self.training.optimal is not None),
             "wall_time": wall,
             "steps_per_second": rate,
         }
@@ -444,7 +466,7 @@ class TabularTeam:
             "signature": self.adapter.signature(),
             "num_timesteps": self.num_timesteps,
             "streams": [learner.stream.get_state() for learner in self.learners],
-            "predict_streams": [stream.get_state() for stream in self._predict_streams],
+            "predict_streams": [stream.get_state() for stream in self.predict_streams],
             "logger": self.logger.records,
             "state_keys": self.adapter.key_tables(),
         }
@@ -502,7 +524,7 @@ class TabularTeam:
                 {n[len(prefix) :]: a for n, a in arrays.items() if n.startswith(prefix)}
             )
             learner.stream.set_state(meta["streams"][k])
-            team._predict_streams[k].set_state(meta["predict_streams"][k])
+            team.predict_streams[k].set_state(meta["predict_streams"][k])
         team.adapter.load_key_tables(meta.get("state_keys", {}))
         team.num_timesteps = meta["num_timesteps"]
         team.logger.records = meta["logger"]

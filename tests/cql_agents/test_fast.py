@@ -40,10 +40,15 @@ def snapshot(team) -> dict:
             env.agents,
             env.last_collision,
         ),
-        "observations": {a: o.tolist() for a, o in team._observations.items()},
-        "infos": team._infos,
+        "observations": {a: o.tolist() for a, o in team.training.observations.items()},
+        "infos": team.training.infos,
         "rows": [{k: v for k, v in r.items() if k not in TIMING} for r in team.logger.records],
-        "counters": (team.num_timesteps, team._episodes, team._cumulative, team._episode_return),
+        "counters": (
+            team.num_timesteps,
+            team.training.episodes,
+            team.training.cumulative,
+            team.training.episode_return,
+        ),
     }
 
 

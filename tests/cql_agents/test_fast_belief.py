@@ -50,7 +50,7 @@ def snapshot(team) -> dict:
     return {
         "tables": [learner.tables() for learner in team.learners],
         "streams": [learner.stream.get_state() for learner in team.learners],
-        "predict_streams": [stream.get_state() for stream in team._predict_streams],
+        "predict_streams": [stream.get_state() for stream in team.predict_streams],
         "explored": [learner.explored for learner in team.learners],
         "world": (
             world.np_random.bit_generator.state,
@@ -61,10 +61,15 @@ def snapshot(team) -> dict:
             world.last_collision,
         ),
         "wrapper": sim_state(wrapper),
-        "observations": {a: o.tolist() for a, o in team._observations.items()},
-        "infos": team._infos,
+        "observations": {a: o.tolist() for a, o in team.training.observations.items()},
+        "infos": team.training.infos,
         "rows": [{k: v for k, v in r.items() if k not in TIMING} for r in team.logger.records],
-        "counters": (team.num_timesteps, team._episodes, team._cumulative, team._episode_return),
+        "counters": (
+            team.num_timesteps,
+            team.training.episodes,
+            team.training.cumulative,
+            team.training.episode_return,
+        ),
     }
 
 
@@ -281,8 +286,8 @@ def test_evaluate_compiled_is_the_python_loop(world, noise, name):
     compiled = evaluate_compiled(other, envs[1], 12, seed=4, gamma=0.9)
     assert_same(python, compiled)
     assert_same(
-        [s.get_state() for s in team._predict_streams],
-        [s.get_state() for s in other._predict_streams],
+        [s.get_state() for s in team.predict_streams],
+        [s.get_state() for s in other.predict_streams],
     )
     assert [lr.explored for lr in team.learners] == [lr.explored for lr in other.learners]
     assert_same([lr.tables() for lr in team.learners], [lr.tables() for lr in other.learners])

@@ -160,7 +160,7 @@ def test_joint_tables_stay_equal_while_streams_differ(cls):
 
 def test_predict_streams_are_private_too():
     model = CQL(grid(2), seed=0)
-    streams = model._predict_streams + [learner.stream for learner in model.learners]
+    streams = model.predict_streams + [learner.stream for learner in model.learners]
     assert len({id(s) for s in streams}) == len({id(s.rng) for s in streams}) == 4
 
 

@@ -202,7 +202,7 @@ def test_save_load_round_trip(name, tmp_path):
     # Continued learning: the env's random state and the episode in progress are not part of a
     # saved model, so a loaded model starts a new episode with its seeded env reset. The
     # original does the same when told to start a new episode; from there both runs are equal.
-    original._env_needs_reset = True
+    original.training.needs_reset = True
     original.learn(3_000)
     loaded.learn(3_000)
     _assert_same_tables(original, loaded)
@@ -274,16 +274,16 @@ def _custom_loop(model, env, steps, env_seed):
 
 @pytest.mark.parametrize("name", sorted(ALGORITHMS))
 def test_act_observe_loop_equals_learn(name):
-    """`learn` is this very loop, with the env seeded from the team's seed (``_env_seed``, the
+    """`learn` is this very loop, with the env seeded from the team's seed (``env_seed``, the
     first child of ``SeedSequence(seed)``). Given the same env seed, a user's loop reproduces
     `learn` bit for bit; it differs only in bookkeeping (`num_timesteps`, logger rows)."""
     cls = ALGORITHMS[name]
     learned = cls(grid(3), seed=5).learn(4_000)
     custom = cls(grid(3), seed=5)
-    _custom_loop(custom, grid(3), 4_000, custom._env_seed)
+    _custom_loop(custom, grid(3), 4_000, custom.env_seed)
     _assert_same_tables(learned, custom)
     assert custom.num_timesteps == 0 and not custom.logger.records
-    other = _custom_loop(cls(grid(3), seed=5), grid(3), 4_000, custom._env_seed + 1)
+    other = _custom_loop(cls(grid(3), seed=5), grid(3), 4_000, custom.env_seed + 1)
     assert any(
         not np.array_equal(a["n_sa"], b["n_sa"])
         for a, b in zip(_tables(custom), _tables(other), strict=True)

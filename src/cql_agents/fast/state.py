@@ -622,28 +622,33 @@ def learn_compiled(
     env = team.env  # the world, or the belief wrapper around it
     algo = _algorithm(team)
     model = world.model
-    if team._optimal is None:
-        team._optimal = optimal_action_mask(model)
-    if team._env_needs_reset:
-        team._observations, team._infos = env.reset(seed=team._env_seed)
-        team._env_needs_reset = False
-        team._episode_return, team._episodes, team._cumulative = 0.0, 0, 0.0
+    if team.training.optimal is None:
+        team.training.optimal = optimal_action_mask(model)
+    if team.training.needs_reset:
+        team.training.observations, team.training.infos = env.reset(seed=team.env_seed)
+        team.training.needs_reset = False
+        team.training.episode_return, team.training.episodes, team.training.cumulative = 0.0, 0, 0.0
     if not env.agents:
         raise ValueError("the env's episode is over: it needs reset() before learning continues")
-    if any(team.adapter.mask(a, team._observations, team._infos) is not None for a in env.agents):
+    if any(
+        team.adapter.mask(a, team.training.observations, team.training.infos) is not None
+        for a in env.agents
+    ):
         raise NotImplementedError("backend='numba' does not support action masks")
     total_timesteps, log_interval = int(total_timesteps), int(log_interval)
 
     arrays = pack(team, algo, total_timesteps)
-    fparams, iparams = _params(team, algo, team._optimal is not None, log_interval, world, arrays)
+    fparams, iparams = _params(
+        team, algo, team.training.optimal is not None, log_interval, world, arrays
+    )
     tables = env_tables(model)
-    optimal = np.ascontiguousarray(team._optimal, dtype=np.bool_)
+    optimal = np.ascontiguousarray(team.training.optimal, dtype=np.bool_)
     env_buf, ienv = _env_arrays(world, reset=False)
     btab, sensor_rng, bel = _belief_arrays(wrapper, model, fparams, iparams)
     acc = np.zeros(loop.NUM_ACC, dtype=np.int64)
-    acc[loop.A_TOTAL_EPISODES] = team._episodes
+    acc[loop.A_TOTAL_EPISODES] = team.training.episodes
     acc[loop.A_TIMESTEPS] = team.num_timesteps
-    facc = np.array([0.0, team._episode_return, team._cumulative])
+    facc = np.array([0.0, team.training.episode_return, team.training.cumulative])
 
     if callback is not None:
         chunk = log_interval
@@ -689,9 +694,9 @@ def learn_compiled(
                     episodes=int(irows[i, loop.A_EPISODES]),
                 )
                 team.num_timesteps = step
-                team._episodes = int(irows[i, loop.A_TOTAL_EPISODES])
-                team._cumulative = float(frows[i, loop.G_CUMULATIVE])
-                row = team._log_row(stats, now - start, stats.steps / max(now - tick, 1e-9))
+                team.training.episodes = int(irows[i, loop.A_TOTAL_EPISODES])
+                team.training.cumulative = float(frows[i, loop.G_CUMULATIVE])
+                row = team.log_row(stats, now - start, stats.steps / max(now - tick, 1e-9))
                 tick = now
                 if progress:
                     progress.update(step)
@@ -736,10 +741,10 @@ def _env_write_back(world, env_buf, ienv, agents) -> None:
 def _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, bel) -> None:
     unpack(team, algo, arrays)
     team.num_timesteps = int(acc[loop.A_TIMESTEPS])
-    team._episodes = int(acc[loop.A_TOTAL_EPISODES])
-    team._cumulative = float(facc[loop.G_CUMULATIVE])
-    team._episode_return = float(facc[loop.G_EPISODE_RETURN])
-    team._last_keys = None
+    team.training.episodes = int(acc[loop.A_TOTAL_EPISODES])
+    team.training.cumulative = float(facc[loop.G_CUMULATIVE])
+    team.training.episode_return = float(facc[loop.G_EPISODE_RETURN])
+    team.training.pending_keys = None
     _env_write_back(world, env_buf, ienv, world.possible_agents)
     state = int(ienv[loop.E_STATE])
     infos: dict[str, dict[str, Any]]
@@ -748,11 +753,11 @@ def _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, be
     else:
         infos = {agent: {"collision": world.last_collision} for agent in world.agents}
     if wrapper is None:
-        team._observations = dict.fromkeys(world.agents, world.observation_of(state))
-        team._infos = infos
+        team.training.observations = dict.fromkeys(world.agents, world.observation_of(state))
+        team.training.infos = infos
     else:
         _belief_write_back(wrapper, bel)
-        team._observations, team._infos = wrapper.outputs(infos)
+        team.training.observations, team.training.infos = wrapper.outputs(infos)
 
 
 # ---------------------------------------------------------------------- evaluation
@@ -831,7 +836,7 @@ def evaluate_compiled(team, env, episodes: int, seed: int | None, gamma: float |
     arrays = pack(team, algo, 0, replay=False)
     fparams, iparams = _params(team, algo, False, 1, world, arrays)
     fparams[loop.F_GAMMA] = gamma
-    rngs, sbuf, spos = stream_arrays(team._predict_streams, max(int(iparams[loop.I_K]), 1))
+    rngs, sbuf, spos = stream_arrays(team.predict_streams, max(int(iparams[loop.I_K]), 1))
     env_buf, ienv = _env_arrays(world, reset=True)
     btab, sensor_rng, bel = _belief_arrays(wrapper, model, fparams, iparams)
     returns = np.zeros((episodes, 2))
@@ -845,7 +850,7 @@ def evaluate_compiled(team, env, episodes: int, seed: int | None, gamma: float |
         a["own"], a["rest"], a["stride"], a["num_own"], a["width"], a["team_strides"],
         returns, counts, *_scratch(team, a, iparams),
     )  # fmt: skip
-    _set_streams(team._predict_streams, sbuf, spos)
+    _set_streams(team.predict_streams, sbuf, spos)
     for learner in team.learners:
         learner.explored = False
     _env_write_back(world, env_buf, ienv, [])
