@@ -240,8 +240,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     spec = RunSpec(args.env, args.algo, args.seed, args.steps, options)
     out = Path(args.out) if args.out else Path("runs") / spec.run_id
     check_writable(out)
-    tabular = registry.algo_entry(args.algo).family == "tabular"
-    summary = train_run(spec, out, progress_bar=tabular and not args.no_progress)
+    summary = train_run(spec, out, progress_bar=not args.no_progress)
     for line in _describe(summary):
         print(line)
     print(f"wrote {out}/metrics.csv, summary.json, {summary.model}")

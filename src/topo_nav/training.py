@@ -101,13 +101,18 @@ def train_sb3(
     hyper: dict,
     progress_bar: bool = False,
 ) -> Training:
-    """Train SB3 baseline ``spec.algo`` (no progress line: `progress_bar` is ignored)."""
+    """Train SB3 baseline ``spec.algo``; `progress_bar` prints a progress line on stderr at
+    every evaluation (SB3's own callbacks are not involved)."""
     rows: list[dict] = []
     start = time.perf_counter()
+    progress = _Progress(spec.steps) if progress_bar else None
 
     def evaluate_at(step: int, policy: Any) -> None:
-        rows.append({"step": step, "wall_time": time.perf_counter() - start - evaluator.time})
+        train_time = time.perf_counter() - start - evaluator.time
+        rows.append({"step": step, "wall_time": train_time})
         evaluator.periodic(step, policy)
+        if progress:
+            progress.update(step, train_time, evaluator.rows.get(step))
 
     model = registry.train_sb3(
         spec.algo,
@@ -119,6 +124,8 @@ def train_sb3(
         on_every=evaluate_at,
     )
     train_time = time.perf_counter() - start - evaluator.time
+    if progress:
+        progress.close()
     if not rows or rows[-1]["step"] != spec.steps:
         rows.append({"step": spec.steps, "wall_time": train_time})
     model.save(run_dir / "model.zip")
