@@ -4,9 +4,10 @@ Importing the package registers the worlds with PettingZoo::
 
     pettingzoo.make("parallel", "topo_nav/grid-v0", size=3)
     pettingzoo.make("aec", "topo_nav/maze-v0")
+    pettingzoo.make("parallel", "topo_nav/warehouse-v0", num_robots=3)
 
-Each world module (`grid_v0`, `maze_v0`, `topo_v0`) has `env()` (AEC), `parallel_env()` and
-`raw_env`; `env.unwrapped.model` is the exact team Markov game (`topo_nav_env.model`), solved by
+Each world module (`grid_v0`, `maze_v0`, `topo_v0`, `warehouse_v0`) has `env()` (AEC),
+`parallel_env()` and `raw_env`; `env.unwrapped.model` is the exact team Markov game (`topo_nav_env.model`), solved by
 `topo_nav_env.solve` and stepped in batches by `topo_nav_env.vector.VectorTeamEnv`.
 `topo_nav_env.planners` has the reference policies under sensor noise (Q*-MLS, QMDP on the
 belief) and their Monte-Carlo evaluation on common random numbers.
@@ -14,13 +15,18 @@ belief) and their Monte-Carlo evaluation on common random numbers.
 
 from pettingzoo import register
 
-from topo_nav_env import grid_v0, maze_v0, solve, topo_v0, vector
+from topo_nav_env import grid_v0, maze_v0, solve, topo_v0, vector, warehouse_v0
 from topo_nav_env.core import TeamNavEnv, World
 from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.model import TabularModel, build_team_model
 from topo_nav_env.planners import QMDP, MonteCarloEvaluation, QStarMLS, evaluate_monte_carlo
 
-WORLDS = {"grid-v0": grid_v0, "maze-v0": maze_v0, "topo-v0": topo_v0}
+WORLDS = {
+    "grid-v0": grid_v0,
+    "maze-v0": maze_v0,
+    "topo-v0": topo_v0,
+    "warehouse-v0": warehouse_v0,
+}
 for _name, _module in WORLDS.items():
     register("parallel", f"topo_nav/{_name}", entry_point=_module.parallel_env)
     register("aec", f"topo_nav/{_name}", entry_point=_module.env)
@@ -42,5 +48,6 @@ __all__ = [
     "solve",
     "topo_v0",
     "vector",
+    "warehouse_v0",
 ]
 __version__ = "0.1.0"

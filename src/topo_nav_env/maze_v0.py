@@ -33,8 +33,9 @@ As in `grid_v0`: +20 when both robots are at their goal cells (any heading; term
 step they share a cell, 0 otherwise; truncation after `max_cycles` (200).
 
 ## Arguments
-`layout` (the map above), `start_headings` ("E", "W"), the four probabilities, and the common
-arguments of `topo_nav_env.core.TeamNavEnv`.
+- `layout` (the map above), `start_headings` ("E", "W"), the four probabilities;
+- obs_type: 'pose' (default), 'one_hot' or 'coords', see TeamNavEnv;
+- the common arguments of `topo_nav_env.core.TeamNavEnv`.
 """
 
 from __future__ import annotations
