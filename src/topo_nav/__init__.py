@@ -4,7 +4,7 @@
 - `registry`: the named worlds and algorithms;
 - one run: `spec` (`RunSpec`), `training` (the tabular and SB3 trainers), `evaluation` (greedy
   evaluations, reference planners), `summary` (`RunSummary`), `run_files` (the run directory's
-  files), `runs` (`train_run`, `run_one`, `is_finished`, `load_run`);
+  files), `runs` (`train_run`, `run_one`, `check_finished`, `load_run`);
 - many runs: `sweep` (`execute`; `sweep.local` a process pool, `sweep.ray` Ray Tune),
   `experiments` (the ``paper`` and ``compare`` sweeps);
 - results: `results` (tables and curves over run folders), `plots` (figures), `episode` (an

@@ -2,19 +2,22 @@
 
     topo-nav envs
     topo-nav train --env grid-3x3 --algo cql --steps 100000 --seed 0 --out runs/x
-    topo-nav eval runs/x [--episodes N]
-    topo-nav render --env maze [--run RUN] [--gif PATH | --png PATH]
+    topo-nav eval runs/x [--episodes N] [--trust-pickle]
+    topo-nav render --env maze [--run RUN [--trust-pickle]] [--gif PATH | --png PATH]
     topo-nav bench paper|compare [--seeds N] [--steps N] [--env NAME] [--out DIR]
     topo-nav plot OUT
 
-Expected failures (bad flags, unknown names, unwritable or missing directories) end with one
-line on stderr and a non-zero exit status.
+Every failure ends with one line on stderr and a non-zero exit status: 2 for bad usage and
+unknown names, 1 for other errors (an unexpected one says so; ``topo-nav --debug ...`` shows its
+traceback), 130 on Ctrl-C, 143 on SIGTERM. Warnings (a run found but not accepted as finished, a
+summary that cannot be read) are lines starting ``topo-nav:`` on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from pathlib import Path
 from typing import Any
@@ -107,6 +110,15 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-interval", type=_positive, help="steps per metrics row (steps/100)")
 
 
+def _add_trust_pickle(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="load an SB3 run's model.zip, which unpickles it: this runs any code the file "
+        "holds, so only for runs you trust",
+    )
+
+
 def _options(args: argparse.Namespace) -> dict:
     options = {**PRESETS.get(getattr(args, "preset", None) or "", {}), **dict(args.sets)}
     for name in ("eval_interval", "eval_episodes", "final_episodes", "log_interval"):
@@ -119,6 +131,7 @@ def _options(args: argparse.Namespace) -> dict:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="Coordinated multi-robot learning on topological maps.")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     sub.add_parser("envs", help="registered worlds with their joint-state and joint-action counts")
@@ -150,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", metavar="RUN", help="a run directory written by train or bench")
     p.add_argument("--episodes", type=_positive, default=100)
     p.add_argument("--seed", type=_non_negative, default=0)
+    _add_trust_pickle(p)
 
     p = sub.add_parser("render", help="an episode as ANSI frames, a GIF or a PNG strip")
     p.add_argument("--env", choices=list(ENVS), metavar="ENV", help="world (default: the run's)")
@@ -162,6 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--png", metavar="PATH", help="write a PNG strip of the frames")
     p.add_argument("--seed", type=_non_negative, default=0)
     p.add_argument("--max-steps", type=_positive, default=200)
+    _add_trust_pickle(p)
 
     p = sub.add_parser("bench", help="the README sweeps: paper (Figs. 4, 5, 7) or compare")
     p.add_argument(
@@ -248,7 +263,7 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 def cmd_eval(args: argparse.Namespace) -> None:
 
-    summary, policy, env_fn = load_run(args.run)
+    summary, policy, env_fn = load_run(args.run, trust_pickle=args.trust_pickle)
     env = env_fn()
     v_star = registry.optimal_value(env)
     result = evaluate(policy, env, episodes=args.episodes, seed=args.seed)
@@ -268,7 +283,9 @@ def cmd_render(args: argparse.Namespace) -> None:
 
     mode = "rgb_array" if args.gif or args.png else "ansi"
     if args.run:
-        summary, policy, env_fn = load_run(args.run, render_mode=mode)
+        summary, policy, env_fn = load_run(
+            args.run, trust_pickle=args.trust_pickle, render_mode=mode
+        )
         if args.env and args.env != summary.env:
             raise CLIError(f"--env {args.env} differs from the run's env {summary.env}")
         name, label = summary.env, f"{summary.algo} (seed {summary.seed})"
@@ -359,26 +376,48 @@ def _one_line(error: BaseException) -> str:
     return " ".join(text.split())
 
 
+EXPECTED = (CLIError, ValueError, OSError, SweepError, ImportError)  # one line, no traceback
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit status (0 ok, 1 error, 2 bad usage, 130 interrupted)."""
+    """Run the CLI; returns the exit status (0 ok, 1 error, 2 bad usage, 130 interrupted, 143
+    terminated)."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as exit_:
         return exit_.code if isinstance(exit_.code, int) else 2
-
+    warnings = logging.StreamHandler(sys.stderr)
+    warnings.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
+    logging.getLogger("topo_nav").addHandler(warnings)
     try:
         COMMANDS[args.command](args)
-    except UnknownName as error:
-        print(f"{PROG}: error: {_one_line(error)}", file=sys.stderr)
-        return 2
-    except (CLIError, ValueError, OSError, SweepError, ImportError, TypeError) as error:
-        print(f"{PROG}: error: {_one_line(error)}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    except (Exception, KeyboardInterrupt) as error:
+        if args.debug:
+            raise
+        code, message = _outcome(error)
+        print(f"{PROG}: {message}", file=sys.stderr)
+        return code
+    except SystemExit as exit_:  # SIGTERM during a sweep (`topo_nav.sweep.execute`)
+        print(f"{PROG}: terminated", file=sys.stderr)
+        return exit_.code if isinstance(exit_.code, int) else 1
+    finally:
+        logging.getLogger("topo_nav").removeHandler(warnings)
     return 0
+
+
+def _outcome(error: BaseException) -> tuple[int, str]:
+    """(exit status, message) of an error that ended a command."""
+    if isinstance(error, KeyboardInterrupt):
+        return 130, "interrupted"
+    if isinstance(error, UnknownName):
+        return 2, f"error: {_one_line(error)}"
+    if isinstance(error, EXPECTED):
+        return 1, f"error: {_one_line(error)}"
+    return 1, (
+        f"unexpected error: {type(error).__name__}: {_one_line(error)} "
+        f"(run {PROG} --debug ... for the traceback)"
+    )
 
 
 if __name__ == "__main__":

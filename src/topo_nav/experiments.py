@@ -18,6 +18,7 @@ from typing import Any
 
 from topo_nav import plots, registry
 from topo_nav.results import compare_table, group_runs
+from topo_nav.run_files import atomic_write
 from topo_nav.spec import RunSpec
 from topo_nav.sweep import Progress, execute
 
@@ -114,6 +115,6 @@ def run_experiment(
     text = f"# {experiment}\n\n" + "\n\n".join(
         f"## {world}\n\n{table}" for world, table in tables.items()
     )
-    (out / f"{experiment}.md").write_text(text + "\n")
+    atomic_write(out / f"{experiment}.md", lambda tmp: tmp.write_text(text + "\n"))
     figures = plots.plot(out) if plot else []
     return {"summaries": summaries, "tables": tables, "figures": figures, "specs": specs}

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from topo_nav.results import curves, group_runs, mean_band
-from topo_nav.run_files import METRICS, read_metrics, read_summary
+from topo_nav.run_files import METRICS, atomic_write, read_metrics, read_summary
 
 PAPER_FIGURES = {"grid-2x2": "Fig. 4", "grid-3x3": "Fig. 5", "maze-belief": "Fig. 7"}
 PANELS = (
@@ -60,6 +60,13 @@ def plot(out: str | Path, to: str | Path | None = None, prefix: str = "") -> lis
     return written
 
 
+def _save(plt, fig, path: Path) -> Path:
+    """Write `fig` as a PNG at `path` (renamed into place) and close it."""
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return path
+
+
 def _steps_axis(ax) -> None:
     from matplotlib.ticker import FuncFormatter
 
@@ -92,9 +99,7 @@ def _plot_run(run_dir: Path, path: Path) -> Path:
     name = f"{summary.algo} on {summary.env}, seed {summary.seed}" if summary else "? on ?, seed ?"
     fig.suptitle(name)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def _reference_lines(runs: dict) -> dict[str, float] | None:
@@ -156,9 +161,7 @@ def _plot_curves(world: str, runs: dict, path: Path) -> Path:
         fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), fontsize=8)
     fig.suptitle(f"{_title(world, algos)}: mean and 95% band over seeds")
     fig.tight_layout(rect=(0, 0.1 if len(labels) > 0 else 0, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def _plot_final(world: str, runs: dict, path: Path) -> Path:
@@ -199,9 +202,7 @@ def _plot_final(world: str, runs: dict, path: Path) -> Path:
         ax.grid(alpha=0.3, axis="y")
     fig.suptitle(f"{world}: final greedy evaluation (mean, 95% band over seeds)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def frames_png(frames: list[np.ndarray], path: str | Path, per_row: int = 8) -> Path:
@@ -219,8 +220,7 @@ def frames_png(frames: list[np.ndarray], path: str | Path, per_row: int = 8) -> 
         canvas[r * (h + pad) : r * (h + pad) + h, c * (w + pad) : c * (w + pad) + w] = frame[
             ..., :3
         ]
-    plt.imsave(path, canvas)
-    return Path(path)
+    return atomic_write(path, lambda tmp: plt.imsave(tmp, canvas, format="png"))
 
 
 def frames_gif(frames: list[np.ndarray], path: str | Path, fps: int = 4) -> Path:
@@ -236,5 +236,14 @@ def frames_gif(frames: list[np.ndarray], path: str | Path, fps: int = 4) -> Path
         Image.fromarray(np.kron(f[..., :3], np.ones((scale, scale, 1), dtype=np.uint8)))
         for f in frames
     ]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    return Path(path)
+    return atomic_write(
+        path,
+        lambda tmp: images[0].save(
+            tmp,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=int(1000 / fps),
+            loop=0,
+        ),
+    )

@@ -15,7 +15,9 @@ hyperparameter of the algorithm.
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +50,7 @@ class EnvEntry:
     description: str
     build: Callable[..., Any]  # build(options: dict, **env_kwargs) -> ParallelEnv
     needs_map: bool = False
+    options: tuple[str, ...] = ("max_cycles",)  # the env options (`ENV_OPTIONS`) it takes
 
 
 def _grid(size: int) -> Callable[..., Any]:
@@ -77,12 +80,17 @@ def _topo(options: dict, **kwargs):
     return topo_v0.parallel_env(**load_map(str(options["map"])), **_common(options), **kwargs)
 
 
-@functools.lru_cache(maxsize=32)
-def _read_map(path: str) -> str:
+def _map_bytes(path: str) -> bytes:
+    """The map file's bytes, read afresh (a run records their hash, `map_sha256`)."""
     try:
-        return Path(path).read_text()
+        return Path(path).read_bytes()
     except OSError as error:
         raise ValueError(f"cannot read map file {path}: {error.strerror or error}") from None
+
+
+def map_sha256(path: str) -> str:
+    """The sha256 of a map file's bytes, as `load_map` reads them."""
+    return hashlib.sha256(_map_bytes(path)).hexdigest()
 
 
 def load_map(path: str) -> dict:
@@ -93,7 +101,10 @@ def load_map(path: str) -> dict:
     "motion": ..., "success_prob": ...}``; anything else is an ASCII map with lettered starts
     (A, B, ...) and goals (a, b, ...).
     """
-    text = _read_map(path)
+    try:
+        text = _map_bytes(path).decode()
+    except UnicodeDecodeError as error:
+        raise ValueError(f"map file {path} is not UTF-8 text: {error}") from None
     if not (path.endswith(".json") or text.lstrip().startswith("{")):
         return {"world_map": text}
     try:
@@ -123,9 +134,18 @@ ENVS: dict[str, EnvEntry] = {
     "grid-3x3": EnvEntry("grid-3x3", "two robots swap corners of a 3x3 grid (Fig. 5)", _grid(3)),
     "maze": EnvEntry("maze", "the oriented maze of Fig. 6, full observability", _maze),
     "maze-belief": EnvEntry(
-        "maze-belief", "the maze with noisy sensing and a Bayes filter (Fig. 7)", _maze_belief
+        "maze-belief",
+        "the maze with noisy sensing and a Bayes filter (Fig. 7)",
+        _maze_belief,
+        options=("max_cycles", "sensor_noise"),
     ),
-    "topo": EnvEntry("topo", "any topological map (--map FILE)", _topo, needs_map=True),
+    "topo": EnvEntry(
+        "topo",
+        "any topological map (--map FILE)",
+        _topo,
+        needs_map=True,
+        options=("map", "max_cycles"),
+    ),
 }
 
 
@@ -143,10 +163,32 @@ def split_options(options: dict) -> tuple[dict, dict, dict]:
     return env, run, hyper
 
 
+def check_env_options(name: str, options: dict) -> None:
+    """A ValueError naming the option when world `name` does not take it or its value has the
+    wrong type (``max_cycles`` an integer >= 1, ``sensor_noise`` a number, ``map`` a path)."""
+    entry = env_entry(name)
+    for key in options:
+        if key not in entry.options:
+            raise ValueError(
+                f"env {name} takes no option {key} (its options: {', '.join(entry.options)})"
+            )
+    if "max_cycles" in options:
+        cycles = options["max_cycles"]
+        if isinstance(cycles, bool) or not isinstance(cycles, numbers.Integral) or cycles < 1:
+            raise ValueError(f"env option max_cycles must be an integer >= 1, got {cycles!r}")
+    if "sensor_noise" in options:
+        noise = options["sensor_noise"]
+        if isinstance(noise, bool) or not isinstance(noise, numbers.Real):
+            raise ValueError(f"env option sensor_noise must be a number, got {noise!r}")
+    if "map" in options and not isinstance(options["map"], str | Path):
+        raise ValueError(f"env option map must be a file name, got {options['map']!r}")
+
+
 def make_env_fn(name: str, env_options: dict | None = None, **env_kwargs) -> Callable[[], Any]:
-    """A zero-argument factory of fresh copies of world `name`."""
+    """A zero-argument factory of fresh copies of world `name` (options checked first)."""
     entry = env_entry(name)
     options = dict(env_options or {})
+    check_env_options(name, options)
     return functools.partial(entry.build, options, **env_kwargs)
 
 
@@ -255,6 +297,9 @@ def train_sb3(
 
 
 def load_sb3(path: Path, env_fn: Callable[[], Any]):
+    """An SB3 policy from a ``model.zip``. SB3 unpickles parts of the file (cloudpickle), which
+    runs any code it holds: call this on trusted files only (`topo_nav.runs.load_run` asks for
+    ``trust_pickle=True``)."""
     return _sb3().SB3Policy.load(path, env_fn)
 
 

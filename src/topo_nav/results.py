@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import warnings
 from collections import defaultdict
@@ -21,9 +22,10 @@ import numpy as np
 
 from topo_nav import registry
 from topo_nav.evaluation import REFERENCE_SHARE
-from topo_nav.run_files import METRICS, read_metrics, read_summary
+from topo_nav.run_files import METRICS, SUMMARY, RunFileError, read_metrics, read_run
 from topo_nav.summary import RunSummary
 
+log = logging.getLogger(__name__)
 STEADY_SUCCESS = 0.97  # "stays coordinated": no later evaluation below this success rate
 Runs = list[tuple[Path, RunSummary]]  # (run dir, summary) of the seeds of one (algo, budget)
 
@@ -39,14 +41,19 @@ def t95(n: int) -> float:
 
 
 def find_runs(out: str | Path) -> Runs:
-    """(run dir, summary) of every finished run directly under `out`, sorted by run id."""
+    """(run dir, summary) of every finished run directly under `out`, sorted by run id.
+
+    A directory whose ``summary.json`` cannot be read as one, or whose files differ from what
+    it records (`topo_nav.run_files.read_run`), is left out with a logged warning saying why.
+    """
     out = Path(out)
     found = []
     for child in sorted(out.iterdir()) if out.is_dir() else []:
-        if child.is_dir():
-            summary = read_summary(child)
-            if summary is not None:
-                found.append((child, summary))
+        if child.is_dir() and (child / SUMMARY).exists():
+            try:
+                found.append((child, read_run(child)))
+            except RunFileError as error:
+                log.warning("%s; left out", error)
     return found
 
 

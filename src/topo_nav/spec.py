@@ -66,6 +66,7 @@ class RunSpec:
         object.__setattr__(self, "options", normal)
         if registry.ENVS[self.env].needs_map and "map" not in self.options_dict:
             raise ValueError(f"env {self.env} needs a map: --map FILE")
+        registry.check_env_options(self.env, registry.split_options(self.options_dict)[0])
         run_settings(self)  # reject bad run options before any run starts
 
     @property

@@ -1,21 +1,28 @@
 """`RunSummary`: what a finished run's ``summary.json`` holds, written and read key for key.
 
-`RunSummary.to_dict` writes the 24 keys of ``summary.json`` in their order; `RunSummary.from_dict`
-reads them back (``references`` and ``steps_to_reference`` may be missing: runs written before
-the belief worlds had reference planners), so existing run directories load unchanged.
+`RunSummary.to_dict` writes the 26 keys of ``summary.json`` in their order; `RunSummary.from_dict`
+reads them back, checking that the file holds an object whose values have the fields' types
+(a ValueError naming the key; a KeyError names a missing one). Keys added later may be missing
+(``references`` and ``steps_to_reference`` in runs written before the reference planners,
+``map_sha256`` and ``files`` in runs written before resume checked the files), so existing run
+directories load unchanged.
 """
 
 from __future__ import annotations
 
 import json
+import types
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Union, get_args, get_origin, get_type_hints
 
 from topo_nav.spec import RunSettings, RunSpec
 
-TIME_FIELDS = ("wall_time", "train_time", "eval_time", "steps_per_second", "finished_at")
-# keys that runs written before the reference planners do not have
-_LATER_KEYS = ("references", "steps_to_reference")
+# fields that differ between runs of one spec: times, and the hashes of files that hold times
+TIME_FIELDS = ("wall_time", "train_time", "eval_time", "steps_per_second", "finished_at", "files")
+# keys that older runs do not have (see the module docstring)
+_LATER_KEYS = ("references", "steps_to_reference", "map_sha256", "files")
+# the final evaluation's numbers the tables and the CLI read
+EVALUATION_KEYS = ("episodes", "success_rate", "collision_rate", "mean_discounted_return")
 
 
 @dataclass(frozen=True)
@@ -28,6 +35,7 @@ class RunSummary:
         family: ``"tabular"`` (`cql_agents`) or ``"sb3"`` (Stable-Baselines3).
         hyperparameters: the algorithm's hyperparameters as trained, defaults filled in.
         settings: the run options with their defaults (`topo_nav.spec.run_settings`).
+        map_sha256: the sha256 of the map file the run was trained on (option ``map``), else None.
         versions: Python's and the packages' versions (None for a package not installed).
         machine: ``platform``, ``processor``, ``cpu_count``.
         optimal_value: V*(start) of the world's exact model; None without one.
@@ -47,6 +55,8 @@ class RunSummary:
             `topo_nav.evaluation.REFERENCE_SHARE` of Q*-MLS's; None if none did (or no
             reference).
         model: the saved model's file name in the run directory.
+        files: ``{name: {"size": bytes, "sha256": hex}}`` of the model and ``metrics.csv`` as
+            written (`topo_nav.run_files.file_record`); None in runs written before.
         train_time: seconds of training (evaluations excluded).
         eval_time: seconds of the periodic and final evaluations.
         wall_time: ``train_time + eval_time``.
@@ -58,6 +68,7 @@ class RunSummary:
     family: str
     hyperparameters: dict[str, Any]
     settings: RunSettings
+    map_sha256: str | None
     versions: dict[str, str | None]
     machine: dict[str, Any]
     optimal_value: float | None
@@ -68,6 +79,7 @@ class RunSummary:
     references: dict[str, dict] | None
     steps_to_reference: int | None
     model: str
+    files: dict[str, dict] | None
     train_time: float
     eval_time: float
     wall_time: float
@@ -108,18 +120,58 @@ class RunSummary:
         return head | {f.name: getattr(self, f.name) for f in fields(self) if f.name != "spec"}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> RunSummary:
-        """The summary of a ``summary.json``'s contents (a KeyError names a missing key)."""
-        values: dict[str, Any] = {
-            f.name: data.get(f.name) if f.name in _LATER_KEYS else data[f.name]
-            for f in fields(cls)
-            if f.name != "spec"
-        }
+    def from_dict(cls, data: Any) -> RunSummary:
+        """The summary of a ``summary.json``'s contents: a KeyError names a missing key, a
+        ValueError a value of the wrong type."""
+        if not isinstance(data, dict):
+            raise ValueError(f"expected a JSON object, got {_json_type(data)}")
+        hints = get_type_hints(cls)
+        values: dict[str, Any] = {}
+        for f in fields(cls):
+            if f.name == "spec":
+                continue
+            value = data.get(f.name) if f.name in _LATER_KEYS else data[f.name]
+            if not _has_type(value, hints[f.name]):
+                raise ValueError(f"{f.name} is {_json_type(value)}: {value!r:.60}")
+            values[f.name] = value
+        final = values["final_evaluation"]
+        for key in EVALUATION_KEYS:
+            if not _has_type(final.get(key), float):
+                raise ValueError(f"final_evaluation.{key} is {_json_type(final.get(key))}")
+        if not isinstance(data["spec"], dict):
+            raise ValueError(f"spec is {_json_type(data['spec'])}")
         return cls(spec=RunSpec.from_dict(data["spec"]), **values)
 
     def to_json(self) -> str:
         """``summary.json``'s text (numpy scalars as numbers, tuples and sets as lists)."""
         return json.dumps(self.to_dict(), indent=2, default=_json_default) + "\n"
+
+
+def _has_type(value: Any, hint: Any) -> bool:
+    """Whether a JSON value fits a field's annotation (``float`` takes integers, not booleans)."""
+    if hint is Any:
+        return True
+    origin = get_origin(hint)
+    if origin in (Union, types.UnionType):
+        return any(_has_type(value, arg) for arg in get_args(hint))
+    if hint is type(None):
+        return value is None
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if origin is dict or (isinstance(hint, type) and issubclass(hint, dict)):
+        return isinstance(value, dict)
+    return isinstance(value, hint)
+
+
+def _json_type(value: Any) -> str:
+    names = {dict: "an object", list: "an array", str: "a string", bool: "a boolean"}
+    if value is None:
+        return "null"
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return "a number"
+    return names.get(type(value), type(value).__name__)
 
 
 def _json_default(value: Any) -> Any:

@@ -8,7 +8,8 @@
   none of the learners' columns).
 
 Both evaluate through the run's `Evaluator` (whose time is not training time) and save the model
-into the run directory before returning.
+into the run directory before returning (`run_files.atomic_write`: a temporary file renamed into
+place).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import Any
 
 from topo_nav import registry
 from topo_nav.evaluation import Evaluator
+from topo_nav.run_files import atomic_write
 from topo_nav.spec import RunSettings, RunSpec
 
 
@@ -87,7 +89,7 @@ def train_tabular(
             progress.update(done, train_time, evaluator.rows.get(done))
     if progress:
         progress.close()
-    model.save(run_dir / "model.npz")
+    atomic_write(run_dir / "model.npz", model.save)
     return Training(model, "model.npz", dict(model.hyperparameters), rows, train_time)
 
 
@@ -128,7 +130,7 @@ def train_sb3(
         progress.close()
     if not rows or rows[-1]["step"] != spec.steps:
         rows.append({"step": spec.steps, "wall_time": train_time})
-    model.save(run_dir / "model.zip")
+    atomic_write(run_dir / "model.zip", model.save)
     hyperparameters = registry.sb3_hyperparameters(spec.algo, hyper)
     return Training(model, "model.zip", hyperparameters, rows, train_time, final_in_last_row=True)
 

@@ -215,6 +215,40 @@ def test_errors_are_one_line(argv, tmp_path, capsys):
     assert len(lines) == 1 and lines[0].startswith("topo-nav"), err
 
 
+@pytest.mark.parametrize(
+    ("env", "setting", "message"),
+    [
+        ("grid-2x2", "max_cycles=2.7", "env option max_cycles must be an integer >= 1, got 2.7"),
+        ("grid-2x2", "max_cycles=abc", "env option max_cycles must be an integer >= 1, got 'abc'"),
+        ("grid-2x2", "sensor_noise=5", "env grid-2x2 takes no option sensor_noise"),
+        ("maze-belief", "sensor_noise=abc", "env option sensor_noise must be a number, got 'abc'"),
+    ],
+)
+def test_env_options_are_checked_before_training(env, setting, message, tmp_path, capsys):
+    code, _, err = run(
+        capsys, "train", "--env", env, "--steps", "10", "--set", setting, "--out", tmp_path / "r"
+    )
+    assert code == 1 and message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "r").exists()
+
+
+def test_an_unexpected_error_is_one_line_and_debug_shows_it(monkeypatch, capsys):
+    from topo_nav import cli
+
+    def broken(args):  # a bug standing in for any unforeseen exception
+        raise RuntimeError("a bug\nover two lines")
+
+    monkeypatch.setitem(cli.COMMANDS, "envs", broken)
+    code, _, err = run(capsys, "envs")
+    assert code == 1 and "Traceback" not in err
+    assert (
+        err
+        == "topo-nav: unexpected error: RuntimeError: a bug over two lines (run topo-nav --debug ... for the traceback)\n"
+    )
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(["--debug", "envs"])
+
+
 def test_errors_without_traceback_via_subprocess(tmp_path):
     result = subprocess.run(
         [_script(), "train", "--env", "grid-2x2", "--out", str(tmp_path / "f" / "x"), "--steps",

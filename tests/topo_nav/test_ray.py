@@ -78,7 +78,11 @@ def _metrics_without_time(path: Path) -> list[dict]:
 
 
 def _layout(out: Path) -> dict[str, list[str]]:
-    return {d.name: sorted(f.name for f in d.iterdir()) for d in sorted(out.iterdir())}
+    """The run directories' files, and the other entries of `out` (the sweep's lock file)."""
+    return {
+        d.name: sorted(f.name for f in d.iterdir()) if d.is_dir() else []
+        for d in sorted(out.iterdir())
+    }
 
 
 # ---------------------------------------------------------------- the Ray backend
@@ -89,7 +93,7 @@ def test_ray_backend_matches_local(tmp_path):
     assert [s.run_id for s in on_ray] == [spec.run_id for spec in specs]
     # the same layout: one directory per run, the same files, nothing of Tune's
     assert _layout(tmp_path / "ray") == _layout(tmp_path / "local")
-    assert sorted(_layout(tmp_path / "ray")) == sorted(spec.run_id for spec in specs)
+    assert sorted(_layout(tmp_path / "ray")) == sorted([".sweep.lock"] + [s.run_id for s in specs])
     for spec, a, b in zip(specs, local, on_ray, strict=True):
         assert json.loads(json.dumps(_without_time(a.to_dict()))) == _without_time(b.to_dict())
         dirs = [tmp_path / side / spec.run_id for side in ("local", "ray")]

@@ -15,8 +15,10 @@ from topo_nav.summary import RunSummary
 
 KEYS = [
     "run_id", "spec", "env", "algo", "seed", "steps", "family", "hyperparameters", "settings",
+    "map_sha256",
     "versions", "machine", "optimal_value", "final_evaluation", "coordinated",
     "steps_to_coordination", "coordination_checked", "references", "steps_to_reference", "model",
+    "files",
     "train_time", "eval_time", "wall_time", "steps_per_second", "finished_at",
 ]  # fmt: skip
 SPEC = RunSpec("grid-2x2", "cql", 3, 300, {"eval_episodes": 2, "final_episodes": 3})
