@@ -142,9 +142,10 @@ def test_kernel_filter_is_the_wrapper_step_by_step(make, noise, factored):
             world.step(actions)
             step(world.joint_state, joint, bool(terms["robot_0"]))
             counts["terminated"] += bool(terms["robot_0"])
-        counts["joint"] += python._joint is not None
-        if python._joint is None and python.factored:
-            counts["rescaled"] += max(python._sums) == 1.0
+        held = python.get_sim_state()
+        counts["joint"] += held["joint"] is not None
+        if held["joint"] is None:
+            counts["rescaled"] += max(held["sums"]) == 1.0
         assert_same(sim_state(python), sim_state(compiled))
     assert counts["terminated"] >= 2
     if noise > 0 and factored is None:

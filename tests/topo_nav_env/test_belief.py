@@ -14,6 +14,7 @@ from pettingzoo.test import parallel_api_test
 
 from topo_nav_env import grid_v0, maze_v0, topo_v0
 from topo_nav_env.wrappers import BeliefStateWrapper
+from topo_nav_env.wrappers.filters import JointFilter
 
 
 # ---------------------------------------------------------------------- brute-force reference
@@ -107,7 +108,7 @@ def run_against_brute(env, steps, seed, noise, filter_noise=None, **kwargs) -> d
         assert np.isfinite(belief).all()
         assert math.isclose(belief.sum(), 1.0, rel_tol=1e-12)
         assert wrapped.most_likely_state == int(np.argmax(belief))
-        joint_steps += wrapped._joint is not None
+        joint_steps += isinstance(wrapped.belief_filter, JointFilter)
         if not wrapped.agents:
             episodes += 1
             obs, infos = wrapped.reset()
@@ -255,18 +256,31 @@ def test_spaces_and_belief_output():
         wrapped.observation_space("robot_9")
 
 
-def test_infos_keep_base_keys_and_add_sensor_and_truth():
-    env = grid_v0.parallel_env(size=3)
+@pytest.mark.parametrize("make", [grid_v0.parallel_env, maze_v0.parallel_env, topo_v0.parallel_env])
+def test_infos_keep_base_keys_and_add_sensor_and_truth_at_reset_and_step(make):
+    """The base env's info keys pass through, and the wrapper adds the same keys at reset and at
+    every step: reset and step infos have the same keys whenever the base env's do."""
+    base, env = make(max_cycles=20), make(max_cycles=20)
     wrapped = BeliefStateWrapper(env, sensor_noise=0.2, seed=0)
-    obs, infos = wrapped.reset(seed=0)
-    assert set(infos["robot_0"]) == {"sensor", "true_state"}
-    assert infos["robot_0"]["true_state"] == tuple(env.unwrapped.state().tolist())
-    obs, rewards, terms, truncs, infos = wrapped.step({"robot_0": 0, "robot_1": 0})
-    for agent in env.possible_agents:
-        assert {"collision", "sensor", "true_state"} <= set(infos[agent])
-        assert infos[agent]["sensor"] == infos["robot_0"]["sensor"]
-        assert infos[agent]["true_state"] == tuple(env.unwrapped.state().tolist())
-        assert len(infos[agent]["sensor"]) == 2
+    added = {"sensor", "true_state"}
+    _, base_infos = base.reset(seed=0)
+    _, infos = wrapped.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        assert set(infos) == set(base_infos)
+        for agent in infos:
+            assert set(infos[agent]) == set(base_infos[agent]) | added
+            assert infos[agent]["sensor"] == infos["robot_0"]["sensor"]
+            assert len(infos[agent]["sensor"]) == len(env.possible_agents)
+            assert infos[agent]["true_state"] == tuple(env.unwrapped.state().tolist())
+        if not wrapped.agents:
+            _, base_infos = base.reset()
+            _, infos = wrapped.reset()
+            continue
+        actions = random_actions(wrapped, rng)
+        *_, base_infos = base.step(actions)
+        *_, infos = wrapped.step(actions)
+        assert all("collision" in info for info in infos.values())
 
 
 def test_render_passes_through():
@@ -274,6 +288,35 @@ def test_render_passes_through():
     wrapped.reset(seed=0)
     assert wrapped.render() == wrapped.unwrapped.render()
     assert isinstance(wrapped.render(), str)
+
+
+@pytest.mark.parametrize("make", [grid_v0.parallel_env, maze_v0.parallel_env])
+def test_float32_belief_output(make):
+    """``belief_dtype=np.float32``: the float64 belief rounded, in a float32 space; the readings,
+    the filter and the most likely state are those of the float64 wrapper."""
+    single = BeliefStateWrapper(make(), 0.3, "belief", seed=0, belief_dtype=np.float32)
+    double = BeliefStateWrapper(make(), 0.3, "belief", seed=0)
+    space = single.observation_space("robot_0")
+    assert space.dtype == np.float32 and space.shape == double.observation_space("robot_0").shape
+    rng = np.random.default_rng(0)
+    obs_s, info_s = single.reset(seed=0)
+    obs_d, info_d = double.reset(seed=0)
+    for _ in range(40):
+        vec = obs_s["robot_0"]
+        assert vec.dtype == np.float32 and not vec.flags.writeable and vec in space
+        assert obs_s["robot_1"] is vec
+        np.testing.assert_array_equal(vec, obs_d["robot_0"].astype(np.float32))
+        assert single.belief.dtype == np.float64
+        np.testing.assert_array_equal(single.belief, double.belief)
+        assert single.most_likely_state == double.most_likely_state
+        assert info_s == info_d
+        if not single.agents:
+            obs_s, info_s = single.reset()
+            obs_d, info_d = double.reset()
+            continue
+        actions = random_actions(single, rng)
+        obs_s, *_, info_s = single.step(actions)
+        obs_d, *_, info_d = double.step(actions)
 
 
 def test_belief_needs_reset():
@@ -311,10 +354,13 @@ def test_zero_likelihood_on_maze_never_nan():
 
 
 # ---------------------------------------------------------------------- PettingZoo API
-@pytest.mark.parametrize("output", ["mls", "belief"])
+@pytest.mark.parametrize(
+    "output,dtype", [("mls", np.float64), ("belief", np.float64), ("belief", np.float32)]
+)
 @pytest.mark.parametrize("make", [grid_v0.parallel_env, maze_v0.parallel_env, topo_v0.parallel_env])
-def test_parallel_api(make, output):
-    parallel_api_test(BeliefStateWrapper(make(), sensor_noise=0.2, output=output), num_cycles=60)
+def test_parallel_api(make, output, dtype):
+    wrapped = BeliefStateWrapper(make(), sensor_noise=0.2, output=output, belief_dtype=dtype)
+    parallel_api_test(wrapped, num_cycles=60)
 
 
 # ---------------------------------------------------------------------- seeding
@@ -434,6 +480,11 @@ def test_sensor_model_frequencies(make, state):
         ({"factored": "yes"}, "factored"),
         ({"seed": -1}, "seed"),
         ({"seed": 1.5}, "seed"),
+        ({"output": "belief", "belief_dtype": np.int64}, "belief_dtype"),
+        ({"output": "belief", "belief_dtype": np.float16}, "belief_dtype"),
+        ({"output": "belief", "belief_dtype": None}, "belief_dtype"),
+        ({"output": "belief", "belief_dtype": "probabilities"}, "belief_dtype"),
+        ({"belief_dtype": np.float32}, "output='belief'"),
     ],
 )
 def test_bad_arguments(kwargs, match):
