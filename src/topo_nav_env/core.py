@@ -21,7 +21,16 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from topo_nav_env.maps import TopologicalMap
-from topo_nav_env.model import TabularModel, build_team_model
+from topo_nav_env.model import (
+    JointCounts,
+    TabularModel,
+    build_team_model,
+    check_budget,
+    check_budget_bytes,
+    check_finite,
+    check_gamma,
+    joint_counts,
+)
 from topo_nav_env.motion import MotionModel
 from topo_nav_env.render import ansi_frame, rgb_frame
 
@@ -29,8 +38,13 @@ _INT_TYPES = frozenset(
     {int, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64}
 )
 UNIFORM_BLOCK = 1024  # uniforms drawn from np_random per refill of the step buffer
-_MODEL_CACHE: dict[tuple, TabularModel] = {}
-_MODEL_CACHE_SIZE = 8
+# bytes per joint transition of the step tables built from a model (`_StepTables`), measured
+STEP_TABLE_BYTES_PER_TRANSITION = 42
+# identical worlds share one model while some env holds it; the most recent models stay alive
+# after their envs are gone as long as together they take at most _RECENT_MODEL_BYTES
+_MODEL_CACHE: weakref.WeakValueDictionary[tuple, TabularModel] = weakref.WeakValueDictionary()
+_RECENT_MODELS: list[TabularModel] = []
+_RECENT_MODEL_BYTES = 256 * 2**20
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,22 +92,34 @@ def validate_world(world: World) -> None:
         raise ValueError("every robot starts at its goal: the episode would be over at reset")
 
 
-def _cached_model(world: World, rewards: tuple[float, float], swap: bool, gamma: float):
+def _cached_model(
+    world: World,
+    rewards: tuple[float, float],
+    swap: bool,
+    gamma: float,
+    budget_bytes: int | None,
+) -> TabularModel:
     key = (world.key, rewards, swap, gamma)
     model = _MODEL_CACHE.get(key)
     if model is None:
+        motions = [world.motion] * len(world.start_poses)
+        counts = joint_counts(motions)
+        needed = counts.model_bytes(swap) + counts.num_transitions * STEP_TABLE_BYTES_PER_TRANSITION
+        check_budget(needed, budget_bytes, counts.describe() + " with its step tables")
         model = build_team_model(
-            [world.motion] * len(world.start_poses),
+            motions,
             world.start_poses,
             world.goal_nodes,
             goal_reward=rewards[0],
             collision_reward=rewards[1],
             swap_collision=swap,
             gamma=gamma,
+            budget_bytes=budget_bytes,
         )
-        if len(_MODEL_CACHE) >= _MODEL_CACHE_SIZE:
-            _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
         _MODEL_CACHE[key] = model
+        _RECENT_MODELS.append(model)
+        while sum(m.nbytes for m in _RECENT_MODELS) > _RECENT_MODEL_BYTES:
+            _RECENT_MODELS.pop(0)
     return model
 
 
@@ -195,7 +221,12 @@ class TeamNavEnv(ParallelEnv):
     - ``collision_reward`` (-10) on a step two robots end on one node (the episode goes on);
     - ``swap_collision`` (False): also count two robots crossing one edge in opposite directions;
     - ``gamma`` (0.95): the model's discount (for planning and learners);
-    - ``render_mode``: None, "human" (prints text), "ansi" or "rgb_array".
+    - ``render_mode``: None, "human" (prints text), "ansi" or "rgb_array";
+    - ``model_budget_bytes`` (None: half the available memory): the most memory the exact model
+      may take; a larger one raises `topo_nav_env.model.ModelTooLargeError` with its estimate
+      (`joint_counts()` gives the sizes without building it).
+
+    The rewards must be finite and gamma in (0, 1]: anything else is a ValueError naming it.
     """
 
     metadata: dict[str, Any] = {
@@ -214,18 +245,29 @@ class TeamNavEnv(ParallelEnv):
         swap_collision: bool = False,
         gamma: float = 0.95,
         render_mode: str | None = None,
+        model_budget_bytes: int | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']} or None, "
                 f"got {render_mode!r}"
             )
+        if not isinstance(swap_collision, bool | np.bool_):
+            raise ValueError(f"swap_collision must be True or False, got {swap_collision!r}")
         self.max_cycles = check_positive_int("max_cycles", max_cycles)
+        rewards = (
+            check_finite("goal_reward", goal_reward),
+            check_finite("collision_reward", collision_reward),
+        )
+        gamma = check_gamma(gamma)
+        if model_budget_bytes is not None:
+            check_budget_bytes(model_budget_bytes)
         self.render_mode = render_mode
         self.world = self._build_world()
         validate_world(self.world)
-        rewards = (float(goal_reward), float(collision_reward))
-        self.model = _cached_model(self.world, rewards, bool(swap_collision), float(gamma))
+        self.model = _cached_model(
+            self.world, rewards, bool(swap_collision), gamma, model_budget_bytes
+        )
 
         n = len(self.world.start_poses)
         self.possible_agents = [f"robot_{k}" for k in range(n)]
@@ -259,6 +301,10 @@ class TeamNavEnv(ParallelEnv):
     def _build_world(self) -> World:
         """The hook each world implements: its map, motion, starts and goals."""
         raise NotImplementedError
+
+    def joint_counts(self) -> JointCounts:
+        """The joint game's sizes (states, joint actions, outcomes, estimated model memory)."""
+        return joint_counts([self.world.motion] * len(self.world.start_poses))
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.MultiDiscrete:
@@ -303,7 +349,7 @@ class TeamNavEnv(ParallelEnv):
     def _state_option(self, value) -> int:
         """``options["state"]``: a joint state index or a sequence of per-robot poses."""
         if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str):
-            state = self.model.encode(np.asarray(value))
+            state = int(self.model.encode(np.asarray(value)))
         elif type(value) in _INT_TYPES and 0 <= value < self.model.num_states:
             state = int(value)
         else:

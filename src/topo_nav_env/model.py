@@ -14,10 +14,18 @@ Joint state index is the ravel of per-robot pose indices with robot 0 most signi
 actions likewise. `build_team_model` makes the game from per-robot `MotionModel`s through their
 Kronecker structure (robots move independently; only the reward couples them) and keeps the
 factors, so `expected_next` contracts one robot at a time instead of touching every joint outcome.
+
+The arrays grow as the product of the robots' pose, action and outcome counts, so the build checks
+its size first: `joint_counts` gives the counts and the estimated memory without building anything,
+and `build_team_model` raises `ModelTooLargeError` when the estimate exceeds its budget (by default
+`DEFAULT_BUDGET_FRACTION` of the memory available, `available_memory`).
 """
 
 from __future__ import annotations
 
+import math
+import numbers
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -26,6 +34,147 @@ from itertools import combinations
 import numpy as np
 
 from topo_nav_env.motion import MotionModel
+
+DEFAULT_BUDGET_FRACTION = 0.5  # of `available_memory()`: the default budget of one model build
+# bytes per joint transition (state, joint action, outcome) at the peak of a build and of the first
+# reads of `next_cdf` and `rewards`, measured: next_states, next_probs, next_rewards, next_cdf (8
+# each), next_collisions (1), the 8-byte product summed into `rewards` and a 1-byte mask
+MODEL_BYTES_PER_TRANSITION = 42
+# and per (state, joint action) row: the expected rewards
+MODEL_BYTES_PER_ROW = 8
+
+
+class ModelTooLargeError(MemoryError):
+    """The exact joint model would need more memory than its budget allows."""
+
+
+def check_finite(name: str, value) -> float:
+    """`value` as a float when it is a finite real number, else a ValueError naming `name`."""
+    if not isinstance(value, numbers.Real) or isinstance(value, bool | np.bool_):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return float(value)
+
+
+def check_gamma(value) -> float:
+    """`value` as a float when it is a discount in (0, 1], else a ValueError."""
+    gamma = check_finite("gamma", value)
+    if not 0 < gamma <= 1:
+        raise ValueError(f"gamma must be in (0, 1], got {value!r}")
+    return gamma
+
+
+def available_memory() -> int:
+    """Bytes this process may still allocate: MemAvailable of /proc/meminfo, capped by the
+    cgroup's memory.max (less its memory.current) where one is set; os.sysconf elsewhere."""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            fields = dict(line.split(":", 1) for line in meminfo)
+        free = int(fields["MemAvailable"].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    try:
+        with (
+            open("/sys/fs/cgroup/memory.max") as limit,
+            open("/sys/fs/cgroup/memory.current") as used,
+        ):
+            cap = limit.read().strip()
+            if cap != "max":
+                free = min(free, int(cap) - int(used.read()))
+    except (OSError, ValueError):
+        pass
+    return max(free, 0)
+
+
+def _gib(size: float) -> str:
+    return f"{size / 2**30:,.1f} GiB" if size >= 2**27 else f"{size / 2**20:,.1f} MiB"
+
+
+@dataclass(frozen=True)
+class JointCounts:
+    """Sizes of the joint game of some robots' motions, known without building it (Python ints:
+    they may exceed int64)."""
+
+    pose_counts: tuple[int, ...]
+    action_counts: tuple[int, ...]
+    outcome_counts: tuple[int, ...]  # the padded outcome width of each robot's motion table
+
+    @property
+    def num_robots(self) -> int:
+        return len(self.pose_counts)
+
+    @property
+    def num_states(self) -> int:
+        return math.prod(self.pose_counts)
+
+    @property
+    def num_joint_actions(self) -> int:
+        return math.prod(self.action_counts)
+
+    @property
+    def num_outcomes(self) -> int:
+        """Outcome columns of a joint row (the product of the robots' widths)."""
+        return math.prod(self.outcome_counts)
+
+    @property
+    def num_transitions(self) -> int:
+        """Entries of each padded joint array: states x joint actions x outcomes."""
+        return self.num_states * self.num_joint_actions * self.num_outcomes
+
+    def model_bytes(self, swap_collision: bool = False) -> int:
+        """Estimated peak memory of `build_team_model` and of its `next_cdf` and `rewards`.
+
+        `swap_collision` adds a temporary of the robots' nodes per transition (2 bytes a robot,
+        maps up to 65,536 nodes)."""
+        per_transition = MODEL_BYTES_PER_TRANSITION
+        if swap_collision:
+            per_transition += self.num_robots * 2
+        rows = self.num_states * self.num_joint_actions
+        return self.num_transitions * per_transition + rows * MODEL_BYTES_PER_ROW
+
+    def describe(self) -> str:
+        return (
+            f"{self.num_robots} robots ({self.num_states:,} joint states x "
+            f"{self.num_joint_actions:,} joint actions x {self.num_outcomes:,} outcomes)"
+        )
+
+
+def joint_counts(motions: Sequence[MotionModel]) -> JointCounts:
+    """The joint game's sizes for robots moving by `motions` (nothing is built)."""
+    return JointCounts(
+        pose_counts=tuple(m.num_poses for m in motions),
+        action_counts=tuple(m.num_actions for m in motions),
+        outcome_counts=tuple(m.next_pose.shape[2] for m in motions),
+    )
+
+
+def check_budget(needed: int, budget_bytes: int | None, what: str, advice: str = "") -> None:
+    """Raise `ModelTooLargeError` when `needed` bytes exceed `budget_bytes` (None: the default
+    fraction of the available memory); the message gives both figures, `what` is being built,
+    and `advice`."""
+    if budget_bytes is None:
+        free = available_memory()
+        budget = int(free * DEFAULT_BUDGET_FRACTION)
+        source = f"{DEFAULT_BUDGET_FRACTION:.0%} of the {_gib(free)} available"
+    else:
+        budget, source = check_budget_bytes(budget_bytes), "model_budget_bytes"
+    if needed > budget:
+        raise ModelTooLargeError(
+            f"the exact model of {what} needs about {_gib(needed)}, over its budget of "
+            f"{_gib(budget)} ({source}): use fewer robots or a smaller map{advice}, or raise "
+            "model_budget_bytes if the memory is there"
+        )
+
+
+def check_budget_bytes(value) -> int:
+    """`value` as an int when it is a positive integer, else a ValueError naming
+    model_budget_bytes."""
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool | np.bool_) or value < 1:
+        raise ValueError(
+            f"model_budget_bytes must be a positive integer (bytes) or None, got {value!r}"
+        )
+    return int(value)
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,15 +211,23 @@ class TabularModel:
 
     @property
     def num_states(self) -> int:
-        return int(np.prod(self.pose_counts))
+        return math.prod(self.pose_counts)
 
     @property
     def num_joint_actions(self) -> int:
-        return int(np.prod(self.action_counts))
+        return math.prod(self.action_counts)
 
     @property
     def num_outcomes(self) -> int:
         return self.next_states.shape[2]
+
+    @property
+    def nbytes(self) -> int:
+        """Memory of the arrays (the cached derived ones included once computed)."""
+        arrays = [self.next_states, self.next_probs, self.next_rewards, self.next_collisions]
+        arrays += [self.terminal, self.initial]
+        arrays += [self.__dict__[k] for k in ("rewards", "next_cdf") if k in self.__dict__]
+        return sum(a.nbytes for a in arrays)
 
     def encode(self, poses) -> int | np.ndarray:
         """Joint state index of per-robot poses (last axis = robots)."""
@@ -173,12 +330,15 @@ def build_team_model(
     collision_reward: float = -10.0,
     swap_collision: bool = False,
     gamma: float = 0.95,
+    budget_bytes: int | None = None,
 ) -> TabularModel:
     """The team game of robots moving independently by their `motions`.
 
     Reward on a transition: `goal_reward` when every robot ends at its goal node (the state is
     terminal), plus `collision_reward` when two robots end on one node or, with `swap_collision`,
-    cross along one edge in opposite directions.
+    cross along one edge in opposite directions. Raises `ModelTooLargeError` before allocating
+    anything when ``joint_counts(motions).model_bytes(swap_collision)`` exceeds `budget_bytes`
+    (None: `DEFAULT_BUDGET_FRACTION` of `available_memory()`).
     """
     motions = tuple(motions)
     if len(motions) < 2:
@@ -188,6 +348,11 @@ def build_team_model(
             f"{len(motions)} robots need one start pose and one goal node each, "
             f"got {len(start_poses)} start poses and {len(goal_nodes)} goal nodes"
         )
+    goal_reward = check_finite("goal_reward", goal_reward)
+    collision_reward = check_finite("collision_reward", collision_reward)
+    gamma = check_gamma(gamma)
+    counts = joint_counts(motions)
+    check_budget(counts.model_bytes(swap_collision), budget_bytes, counts.describe())
     pose_counts = tuple(m.num_poses for m in motions)
     action_counts = tuple(m.num_actions for m in motions)
     next_states = np.zeros((1, 1, 1), dtype=np.int64)
@@ -203,7 +368,9 @@ def build_team_model(
 
     num_states = next_states.shape[0]
     poses = np.stack(np.unravel_index(np.arange(num_states), pose_counts), axis=-1)
+    num_nodes = max(int(m.pose_node.max()) for m in motions) + 1
     nodes = np.stack([m.pose_node[poses[:, k]] for k, m in enumerate(motions)], axis=-1)
+    nodes = nodes.astype(np.min_scalar_type(num_nodes))  # small: swap gathers it per transition
     at_goal = (nodes == np.asarray(goal_nodes)).all(axis=1)
     shared = np.zeros(num_states, dtype=bool)
     for i, j in combinations(range(len(motions)), 2):
@@ -218,8 +385,8 @@ def build_team_model(
                 & (here[..., j] == there[..., i])
                 & (here[..., i] != there[..., i])
             )
-    rewards = np.where(at_goal[next_states], float(goal_reward), 0.0)
-    rewards += np.where(collisions, float(collision_reward), 0.0)
+    rewards = np.where(at_goal[next_states], goal_reward, 0.0)
+    rewards += np.where(collisions, collision_reward, 0.0)
 
     # terminal states are absorbing with reward 0
     next_states[at_goal] = np.flatnonzero(at_goal)[:, None, None]

@@ -16,6 +16,7 @@ row has the same width). Three families, with the paper's numbers as defaults:
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -36,6 +37,36 @@ class MotionModel:
     pose_node: np.ndarray  # (num_poses,) node of each pose
     action_names: tuple[str, ...]
     poses_per_node: int = 1
+
+    def __post_init__(self) -> None:
+        shape = self.next_pose.shape
+        if self.next_pose.ndim != 3 or self.prob.shape != shape:
+            raise ValueError(
+                f"next_pose {shape} and prob {self.prob.shape} must share one 3-D shape "
+                "(poses, actions, outcomes)"
+            )
+        if not np.issubdtype(self.next_pose.dtype, np.integer):
+            raise ValueError(f"next_pose must hold integer poses, got {self.next_pose.dtype}")
+        if self.pose_node.shape != shape[:1] or len(self.action_names) != shape[1]:
+            raise ValueError(
+                f"{shape[0]} poses and {shape[1]} actions need as many pose_node entries and "
+                f"action_names, got {self.pose_node.shape[0]} and {len(self.action_names)}"
+            )
+        sums = self.prob.sum(axis=-1)
+        for bad, what in (
+            ((self.next_pose < 0) | (self.next_pose >= shape[0]), "a next pose outside the poses"),
+            (~(np.isfinite(self.prob) & (self.prob >= 0)), "a negative or non-finite probability"),
+            (
+                ~np.isclose(sums, 1.0, rtol=0, atol=1e-9)[..., None],
+                "probabilities not summing to 1",
+            ),
+        ):
+            if bad.any():
+                pose, action = (int(i) for i in np.argwhere(bad)[0][:2])
+                raise ValueError(
+                    f"{self.kind} motion: pose {pose}, action {self.action_names[action]!r} has "
+                    f"{what} (probabilities {self.prob[pose, action].tolist()})"
+                )
 
     @property
     def num_poses(self) -> int:
@@ -58,7 +89,11 @@ class MotionModel:
 
 
 def _check_probability(name: str, value: float) -> float:
-    if not isinstance(value, int | float) or isinstance(value, bool) or not 0 <= value <= 1:
+    if (
+        not isinstance(value, numbers.Real)
+        or isinstance(value, bool | np.bool_)
+        or not 0 <= value <= 1
+    ):
         raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
     return float(value)
 

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
 from topo_nav_env import grid_v0, maze_v0, topo_v0
 from topo_nav_env.core import TeamNavEnv, World
+from topo_nav_env.model import build_team_model
 
 
 @pytest.fixture
@@ -148,6 +151,45 @@ def test_bad_max_cycles(bad):
 def test_bad_gamma(bad):
     with pytest.raises(ValueError, match="gamma must be in"):
         grid_v0.parallel_env(gamma=bad)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), np.float32("nan")])
+@pytest.mark.parametrize("name", ["goal_reward", "collision_reward", "gamma"])
+def test_non_finite_arguments_are_refused_by_name(name, bad):
+    # collision_reward=inf made NaN rewards (inf - inf on a collision at the goal)
+    with pytest.raises(ValueError, match=f"{name} must be finite, got"):
+        grid_v0.parallel_env(**{name: bad})
+    with pytest.raises(ValueError, match=f"{name} must be finite, got"):
+        build_team_model(grid_v0.raw_env().model.motions, (6, 8), (2, 0), **{name: bad})
+
+
+@pytest.mark.parametrize("bad", ["1", None, True, [1.0]])
+def test_non_numeric_rewards(bad):
+    with pytest.raises(
+        ValueError, match=f"collision_reward must be a real number, got {re.escape(repr(bad))}"
+    ):
+        grid_v0.parallel_env(collision_reward=bad)
+
+
+@pytest.mark.parametrize("bad", ["no", 0, 1, None])
+def test_swap_collision_must_be_a_bool(bad):
+    with pytest.raises(ValueError, match=f"swap_collision must be True or False, got {bad!r}"):
+        grid_v0.parallel_env(swap_collision=bad)
+
+
+def test_numpy_scalars_are_accepted_as_numbers():
+    env = grid_v0.parallel_env(
+        size=2,
+        success_prob=np.float32(1.0),
+        goal_reward=np.float64(1.0),
+        collision_reward=np.float32(-0.5),
+        gamma=np.float32(0.5),
+        swap_collision=np.bool_(False),
+    )
+    assert env.unwrapped.model.gamma == 0.5
+    env.reset(seed=0, options={"state": [2, 0]})
+    _, rewards, _, _, _ = env.step({"robot_0": 0, "robot_1": 0})  # both end on (0, 0)
+    assert rewards["robot_0"] == -0.5 and type(rewards["robot_0"]) is float
 
 
 @pytest.mark.parametrize("bad", [1.1, -0.1, "0.9", True])

@@ -120,3 +120,42 @@ def test_compass_needs_compass_labels():
         motion.compass(world)
     with pytest.raises(ValueError, match="oriented motion needs compass-labelled edges"):
         motion.oriented(world)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("prob", np.nan, "pose 1, action 'E' has a negative or non-finite probability"),
+        ("prob", np.inf, "pose 1, action 'E' has a negative or non-finite probability"),
+        ("prob", -0.1, "pose 1, action 'E' has a negative or non-finite probability"),
+        ("prob", 0.5, r"pose 1, action 'E' has probabilities not summing to 1 \(.*0\.5"),
+        ("next_pose", 4, "pose 1, action 'E' has a next pose outside the poses"),
+        ("next_pose", -1, "pose 1, action 'E' has a next pose outside the poses"),
+    ],
+)
+def test_motion_tables_are_validated(field, value, match):
+    # a world may bring its own MotionModel: bad tables are refused where they are made
+    good = motion.compass(TopologicalMap.grid(2))
+    arrays = {"next_pose": good.next_pose.copy(), "prob": good.prob.copy()}
+    arrays[field][1, E, 0] = value
+    with pytest.raises(ValueError, match=f"compass motion: {match}"):
+        motion.MotionModel(
+            "compass", arrays["next_pose"], arrays["prob"], good.pose_node, good.action_names
+        )
+
+
+def test_motion_table_shapes_are_validated():
+    good = motion.compass(TopologicalMap.grid(2))
+    with pytest.raises(ValueError, match="must share one 3-D shape"):
+        motion.MotionModel(
+            "x", good.next_pose, good.prob[:, :, :1], good.pose_node, good.action_names
+        )
+    with pytest.raises(ValueError, match="4 poses and 4 actions need as many"):
+        motion.MotionModel("x", good.next_pose, good.prob, good.pose_node[:3], good.action_names)
+    with pytest.raises(ValueError, match="next_pose must hold integer poses"):
+        motion.MotionModel("x", good.prob, good.prob, good.pose_node, good.action_names)
+
+
+def test_numpy_probabilities_are_accepted():
+    world = TopologicalMap.grid(2)
+    assert distribution(motion.compass(world, np.float32(0.5)), 2, E) == {3: 0.5, 2: 0.5}
