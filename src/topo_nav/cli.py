@@ -1,16 +1,24 @@
 """``topo-nav``: the command line over `topo_nav` (parsing and printing only).
 
-    topo-nav envs
+    topo-nav envs [--robots N] [--map FILE]
     topo-nav train --env grid-3x3 --algo cql --steps 100000 --seed 0 --out runs/x
+    topo-nav train --env warehouse --robots 3 --steps 1000000 --backend numba
     topo-nav eval runs/x [--episodes N] [--trust-pickle]
     topo-nav render --env maze [--run RUN [--trust-pickle]] [--gif PATH | --png PATH]
-    topo-nav bench paper|compare [--seeds N] [--steps N] [--env NAME] [--out DIR]
+    topo-nav bench paper|compare [--seeds N] [--steps N] [--env NAME] [--robots 2,3] [--out DIR]
     topo-nav plot OUT
+
+Worlds: grid-2x2, grid-3x3, maze, maze-belief, warehouse and topo (any map, --map FILE);
+``--robots N`` sets the team size of those that take one (grid-3x3, warehouse, topo), and runs
+with different teams are different runs (`topo_nav.spec`). ``envs`` lists each world's joint
+states, joint actions and the estimated memory of its exact model, without asking for the model.
 
 Every failure ends with one line on stderr and a non-zero exit status: 2 for bad usage and
 unknown names, 1 for other errors (an unexpected one says so; ``topo-nav --debug ...`` shows its
-traceback), 130 on Ctrl-C, 143 on SIGTERM. Warnings (a run found but not accepted as finished, a
-summary that cannot be read) are lines starting ``topo-nav:`` on stderr.
+traceback), 130 on Ctrl-C, 143 on SIGTERM. An exact model over its memory budget
+(`topo_nav_env.model.ModelTooLargeError`) is such a line too: its estimate and what to do.
+Warnings (a run found but not accepted as finished, a summary that cannot be read) are lines
+starting ``topo-nav:`` on stderr.
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ from topo_nav.runs import load_run, train_run
 from topo_nav.spec import RunSpec
 from topo_nav.summary import RunSummary
 from topo_nav.sweep import SweepError
+from topo_nav_env.model import DEFAULT_BUDGET_FRACTION, ModelTooLargeError, available_memory
 
 PROG = "topo-nav"
 
@@ -110,6 +119,22 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-interval", type=_positive, help="steps per metrics row (steps/100)")
 
 
+def _robots_list(text: str) -> list[int]:
+    """``--robots`` of bench: team sizes, comma-separated (repeatable)."""
+    return [_positive(item) for item in text.split(",") if item.strip()]
+
+
+def _add_robots(parser: argparse.ArgumentParser, what: str, many: bool = False) -> None:
+    takes = ", ".join(n for n, e in ENVS.items() if e.check_team is not None)
+    parser.add_argument(
+        "--robots",
+        metavar="N[,N...]" if many else "N",
+        type=_robots_list if many else _positive,
+        action="extend" if many else "store",
+        help=f"{what} (worlds that take a team size: {takes}; default 2, topo: the map's)",
+    )
+
+
 def _add_trust_pickle(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--trust-pickle",
@@ -134,9 +159,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    sub.add_parser("envs", help="registered worlds with their joint-state and joint-action counts")
+    sub.add_parser(
+        "envs",
+        help="registered worlds with their joint states, joint actions and estimated model memory",
+    )
     p = sub.choices["envs"]
     p.add_argument("--map", help="also describe the topo world on this map file")
+    _add_robots(p, "list the worlds with N robots")
 
     p = sub.add_parser("train", help="train one algorithm on one world")
     p.add_argument(
@@ -156,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--backend", choices=["python", "numba"], default="python", help="tabular learner backend"
     )
     p.add_argument("--map", help="map file for --env topo (ASCII map or JSON adjacency)")
+    _add_robots(p, "robots in the team")
     p.add_argument("--no-progress", action="store_true", help="no progress line")
     _add_run_options(p)
 
@@ -163,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", metavar="RUN", help="a run directory written by train or bench")
     p.add_argument("--episodes", type=_positive, default=100)
     p.add_argument("--seed", type=_non_negative, default=0)
+    _add_robots(p, "check that the run has N robots")
     _add_trust_pickle(p)
 
     p = sub.add_parser("render", help="an episode as ANSI frames, a GIF or a PNG strip")
@@ -171,6 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--run", metavar="RUN", help="play this run's policy (default: the Q*-optimal policy)"
     )
     p.add_argument("--map", help="map file for --env topo")
+    _add_robots(p, "robots in the team of --env (with --run: check that the run has N)")
     out = p.add_mutually_exclusive_group()
     out.add_argument("--gif", metavar="PATH", help="write an animated GIF")
     out.add_argument("--png", metavar="PATH", help="write a PNG strip of the frames")
@@ -184,7 +216,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seeds", type=_positive, default=10, help="seeds per (world, algo) (10)")
     p.add_argument("--steps", type=_positive, help="step budget per run (default: per world)")
-    p.add_argument("--env", choices=list(ENVS), metavar="ENV", help="restrict to one world")
+    p.add_argument(
+        "--env",
+        choices=list(ENVS),
+        metavar="ENV",
+        help="restrict to one world (compare: also warehouse, not run by default)",
+    )
+    _add_robots(p, "run every world with each of these team sizes", many=True)
     p.add_argument(
         "--algo",
         action="append",
@@ -212,18 +250,59 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ---------------------------------------------------------------------- commands
-def cmd_envs(args: argparse.Namespace) -> None:
+def _size(nbytes: int) -> str:
+    """Bytes in binary units, e.g. ``4.1 MiB``."""
+    value, units = float(nbytes), ["B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB", "ZiB"]
+    while value >= 1024 and len(units) > 1:
+        value, units = value / 1024, units[1:]
+    return f"{value:,.0f} {units[0]}" if units[0] == "B" else f"{value:,.1f} {units[0]}"
 
-    print(f"{'env':<12} {'joint states':>12} {'joint actions':>13}  description")
+
+ENVS_HEADER = ("env", "robots", "joint states", "joint actions", "model memory", "description")
+
+
+def cmd_envs(args: argparse.Namespace) -> None:
+    """One row per world: the sizes of its joint game (`registry.joint_counts`, without asking
+    for the exact model); a world that cannot take ``--robots N`` or needs ``--map`` shows ``-``
+    and why."""
+    budget = int(available_memory() * DEFAULT_BUDGET_FRACTION)
+    rows, over = [], False
     for name, entry in registry.ENVS.items():
         options = {"map": args.map} if name == "topo" and args.map else {}
         if entry.needs_map and not options:
-            print(f"{name:<12} {'-':>12} {'-':>13}  {entry.description}")
+            rows.append((name, "-", "-", "-", "-", entry.description))
             continue
-        model = registry.base_model(registry.make_env_fn(name, options)())
-        states = f"{model.num_states:,}" if model is not None else "?"
-        actions = f"{model.num_joint_actions:,}" if model is not None else "?"
-        print(f"{name:<12} {states:>12} {actions:>13}  {entry.description}")
+        try:
+            counts = registry.joint_counts(name, options, robots=args.robots)
+        except ValueError as error:
+            if name == "topo":  # the map file is the user's: its errors are theirs
+                raise
+            rows.append((name, "-", "-", "-", "-", _one_line(error)))
+            continue
+        memory = counts.model_bytes()
+        over |= memory > budget
+        rows.append(
+            (
+                name,
+                str(counts.num_robots),
+                f"{counts.num_states:,}",
+                f"{counts.num_joint_actions:,}",
+                _size(memory) + (" *" if memory > budget else ""),
+                entry.description,
+            )
+        )
+    widths = [max(len(row[i]) for row in (ENVS_HEADER, *rows)) for i in range(5)]
+    for row in (ENVS_HEADER, *rows):
+        cells = [row[0].ljust(widths[0])] + [
+            c.rjust(w) for c, w in zip(row[1:5], widths[1:], strict=True)
+        ]
+        print("  ".join(cells + [row[5]]))
+    if over:
+        print(
+            f"* over the default budget of an exact model ({_size(budget)}, "
+            f"{DEFAULT_BUDGET_FRACTION:.0%} of the memory available; train and bench take "
+            "--set model_budget_bytes=BYTES)"
+        )
 
 
 def _describe(summary: RunSummary) -> list[str]:
@@ -238,7 +317,7 @@ def _describe(summary: RunSummary) -> list[str]:
     else:
         coordination = f"coordinated at step {steps:,}"
     return [
-        f"{summary.algo} on {summary.env}, seed {summary.seed}: {summary.steps:,} steps "
+        f"{summary.algo} on {summary.spec.world}, seed {summary.seed}: {summary.steps:,} steps "
         f"in {summary.train_time:.1f} s ({summary.steps_per_second:,.0f} steps/s)",
         f"final evaluation ({final['episodes']} episodes): success {final['success_rate']:.1%}, "
         f"collisions {final['collision_rate']:.1%}, discounted return "
@@ -252,7 +331,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     options = _options(args)
     if args.backend != "python":
         options["backend"] = args.backend
-    spec = RunSpec(args.env, args.algo, args.seed, args.steps, options)
+    spec = RunSpec(args.env, args.algo, args.seed, args.steps, options, robots=args.robots)
     out = Path(args.out) if args.out else Path("runs") / spec.run_id
     check_writable(out)
     summary = train_run(spec, out, progress_bar=not args.no_progress)
@@ -261,16 +340,24 @@ def cmd_train(args: argparse.Namespace) -> None:
     print(f"wrote {out}/metrics.csv, summary.json, {summary.model}")
 
 
+def _check_team(args: argparse.Namespace, env: Any) -> None:
+    """A CLIError when ``--robots`` differs from the team of a run's world."""
+    team = len(env.possible_agents)
+    if args.robots is not None and args.robots != team:
+        raise CLIError(f"--robots {args.robots} differs from the run's {team} robots")
+
+
 def cmd_eval(args: argparse.Namespace) -> None:
 
     summary, policy, env_fn = load_run(args.run, trust_pickle=args.trust_pickle)
     env = env_fn()
+    _check_team(args, env)
     v_star = registry.optimal_value(env)
     result = evaluate(policy, env, episodes=args.episodes, seed=args.seed)
     ratio = (
         f" = {result.mean_discounted_return / v_star:.3f} V* (V* = {v_star:.3f})" if v_star else ""
     )
-    print(f"{summary.algo} on {summary.env}, seed {summary.seed}, {summary.steps:,} steps")
+    print(f"{summary.algo} on {summary.spec.world}, seed {summary.seed}, {summary.steps:,} steps")
     print(
         f"{result.episodes} episodes: success {result.success_rate:.1%}, collisions "
         f"{result.collision_rate:.1%}, mean length {result.mean_length:.1f}, discounted return "
@@ -288,14 +375,16 @@ def cmd_render(args: argparse.Namespace) -> None:
         )
         if args.env and args.env != summary.env:
             raise CLIError(f"--env {args.env} differs from the run's env {summary.env}")
-        name, label = summary.env, f"{summary.algo} (seed {summary.seed})"
+        name, label = summary.spec.world, f"{summary.algo} (seed {summary.seed})"
         env = env_fn()
+        _check_team(args, env)
     else:
         if not args.env:
             raise CLIError("render needs --env NAME or --run RUN")
         options = {"map": args.map} if args.map else {}
-        env = registry.make_env_fn(args.env, options, render_mode=mode)()
-        policy, name, label = OptimalPolicy(env), args.env, "the Q*-optimal policy"
+        env = registry.make_env_fn(args.env, options, robots=args.robots, render_mode=mode)()
+        name = registry.world_name(args.env, args.robots)
+        policy, label = OptimalPolicy(env), "the Q*-optimal policy"
     episode = play(env, policy, seed=args.seed, max_steps=args.max_steps)
     frames = episode.frames
     summary_line = (
@@ -347,6 +436,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
         learner_backend=args.learner_backend,
         progress=_progress,
         plot=not args.no_plot,
+        robots=args.robots,
         **backend_options,
     )
     for world, table in result["tables"].items():
@@ -377,6 +467,10 @@ def _one_line(error: BaseException) -> str:
 
 
 EXPECTED = (CLIError, ValueError, OSError, SweepError, ImportError)  # one line, no traceback
+MODEL_ADVICE = (
+    "topo-nav envs --robots N lists the worlds' model sizes; train and bench take "
+    "--set model_budget_bytes=BYTES"
+)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -412,6 +506,8 @@ def _outcome(error: BaseException) -> tuple[int, str]:
         return 130, "interrupted"
     if isinstance(error, UnknownName):
         return 2, f"error: {_one_line(error)}"
+    if isinstance(error, ModelTooLargeError):
+        return 1, f"error: {_one_line(error)} ({MODEL_ADVICE})"
     if isinstance(error, EXPECTED):
         return 1, f"error: {_one_line(error)}"
     return 1, (

@@ -37,23 +37,28 @@ def compiled(settings: RunSettings) -> bool:
 
 
 @functools.lru_cache(maxsize=16)
-def _planner_results(env: str, env_options: tuple, episodes: int, seed: int, reseed: bool) -> dict:
-    """The reference planners' evaluations of world `env` (cached: every run of a sweep
-    evaluates on the same episodes)."""
-    world = registry.make_env_fn(env, dict(env_options))()
+def _planner_results(
+    env: str, env_options: tuple, robots: int | None, episodes: int, seed: int, reseed: bool
+) -> dict:
+    """The reference planners' evaluations of world `env` with `robots` robots (cached: every
+    run of a sweep evaluates on the same episodes)."""
+    world = registry.make_env_fn(env, dict(env_options), robots=robots)()
     return {
         name: asdict(evaluate(policy, world, episodes=episodes, seed=seed, reseed=reseed))
         for name, policy in registry.reference_policies(world).items()
     }
 
 
-def reference_results(env: str, env_options: dict, settings: RunSettings) -> dict[str, dict]:
+def reference_results(
+    env: str, env_options: dict, robots: int | None, settings: RunSettings
+) -> dict[str, dict]:
     """``{"eval": ..., "final": ...}``: the reference planners' evaluations on the periodic and
     on the final evaluation's episodes (each ``{}`` on a world without reference planners)."""
     frozen, reseed = tuple(sorted(env_options.items())), not compiled(settings)
+    periodic, final = settings["eval_episodes"], settings["final_episodes"]
     return {
-        "eval": _planner_results(env, frozen, settings["eval_episodes"], EVAL_SEED, reseed),
-        "final": _planner_results(env, frozen, settings["final_episodes"], FINAL_SEED, reseed),
+        "eval": _planner_results(env, frozen, robots, periodic, EVAL_SEED, reseed),
+        "final": _planner_results(env, frozen, robots, final, FINAL_SEED, reseed),
     }
 
 

@@ -2,9 +2,12 @@
 
 - `paper`: the paper's Figs. 4, 5 and 7, CQL on grid-2x2, grid-3x3 and maze-belief: cumulative
   reward and probability of coordination against steps, mean and 95% band over the seeds.
-- `compare`: every algorithm on grid-2x2, grid-3x3, maze and maze-belief; a table per world
-  (`compare_table`) of steps to coordination, final success and collision rates, discounted
-  return / V*, wall time and steps/s.
+- `compare`: every algorithm on grid-2x2, grid-3x3, maze and maze-belief (and on warehouse when
+  ``env="warehouse"`` asks for it); a table per world (`compare_table`) of steps to coordination,
+  final success and collision rates, discounted return / V*, wall time and steps/s.
+
+``robots`` gives the team sizes to run each world with (every size a run of its own, a table and
+figures of its own); by default the worlds' default teams.
 
 Both write their runs into ``out`` (resumable, see `topo_nav.sweep`), then
 ``paper.md`` / ``compare.md`` (tables over every finished run in ``out``) and PNGs (`plots`).
@@ -36,18 +39,22 @@ WORLD_OPTIONS = {
     },
 }
 COMPARE = {"grid-2x2": 20_000, "grid-3x3": 100_000, "maze": 300_000, "maze-belief": 300_000}
+# worlds `compare` runs only when `env` names them, with their default budgets
+# (CQL with 2 robots on the warehouse: coordinated by 50,000-100,000 steps in seeds 0 and 1)
+COMPARE_ON_REQUEST = {"warehouse": 300_000}
 EXPERIMENTS = ("paper", "compare")
 
 
-def _worlds(defaults: dict, env: str | None) -> dict:
+def _worlds(defaults: dict, env: str | None, on_request: dict) -> dict:
     if env is None:
         return dict(defaults)
     registry.env_entry(env)
-    if env not in defaults:
+    budgets = {**defaults, **on_request}
+    if env not in budgets:
         raise registry.UnknownName(
-            f"env {env!r} is not part of this experiment; choose from {', '.join(defaults)}"
+            f"env {env!r} is not part of this experiment; choose from {', '.join(budgets)}"
         )
-    return {env: defaults[env]}
+    return {env: budgets[env]}
 
 
 def _options(world: str, algo: str, options: dict, learner_backend: str | None) -> dict:
@@ -69,21 +76,35 @@ def specs_for(
     algos: Sequence[str] | None = None,
     options: dict | None = None,
     learner_backend: str | None = None,
+    robots: Sequence[int] | None = None,
 ) -> list[RunSpec]:
-    """The runs of `experiment` ("paper" or "compare")."""
+    """The runs of `experiment` ("paper" or "compare"), each world with each team size of
+    `robots` (None: its default team)."""
     if experiment not in EXPERIMENTS:
         raise registry.UnknownName(f"unknown experiment {experiment!r}; choose from {EXPERIMENTS}")
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds must be a positive integer, got {seeds!r}")
-    worlds = _worlds(PAPER if experiment == "paper" else COMPARE, env)
+    if experiment == "paper":
+        worlds = _worlds(PAPER, env, {})
+    else:
+        worlds = _worlds(COMPARE, env, COMPARE_ON_REQUEST)
     if algos is None:
         algos = ["cql"] if experiment == "paper" else list(registry.ALGOS)
     for algo in algos:
         registry.algo_entry(algo)
     options = options or {}
+    teams: Sequence[int | None] = robots or [None]
     return [
-        RunSpec(world, algo, seed, steps or budget, _options(world, algo, options, learner_backend))
+        RunSpec(
+            world,
+            algo,
+            seed,
+            steps or budget,
+            _options(world, algo, options, learner_backend),
+            robots=team,
+        )
         for world, budget in worlds.items()
+        for team in teams
         for algo in algos
         for seed in range(seeds)
     ]
@@ -102,10 +123,11 @@ def run_experiment(
     learner_backend: str | None = None,
     progress: Progress | None = None,
     plot: bool = True,
+    robots: Sequence[int] | None = None,
     **backend_options: Any,
 ) -> dict:
     """Run (or resume) `experiment` into `out`; tables and figures of everything in `out`."""
-    specs = specs_for(experiment, seeds, steps, env, algos, options, learner_backend)
+    specs = specs_for(experiment, seeds, steps, env, algos, options, learner_backend, robots)
     summaries = execute(
         specs, out, backend=backend, workers=workers, progress=progress, **backend_options
     )

@@ -1,9 +1,10 @@
 """PNG figures from any `topo-nav train` run directory or `topo-nav bench` output directory.
 
 `plot(out)` writes, for a run directory (one ``metrics.csv``), ``curves.png``; for a bench
-directory, per world ``curves_<env>.png`` (cumulative reward, probability of coordination and the
+directory, per world (`RunSpec.world`: the env, with ``-<N>robots`` for another team than its
+default) ``curves_<world>.png`` (cumulative reward, probability of coordination and the
 greedy policy's discounted return / V* against steps; mean and 95% band over seeds, one line per
-algorithm) and, when several algorithms ran, ``final_<env>.png`` (final success rate and
+algorithm) and, when several algorithms ran, ``final_<world>.png`` (final success rate and
 return / V* per algorithm); the numbers come from `topo_nav.results`. `frames_png` and
 `frames_gif` draw the frames of an episode (``topo-nav render``). matplotlib (Agg backend) is
 imported only here, when a figure is drawn.
@@ -96,7 +97,11 @@ def _plot_run(run_dir: Path, path: Path) -> Path:
         _steps_axis(ax)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    name = f"{summary.algo} on {summary.env}, seed {summary.seed}" if summary else "? on ?, seed ?"
+    name = (
+        f"{summary.algo} on {summary.spec.world}, seed {summary.seed}"
+        if summary
+        else "? on ?, seed ?"
+    )
     fig.suptitle(name)
     fig.tight_layout()
     return _save(plt, fig, path)

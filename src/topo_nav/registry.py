@@ -1,8 +1,14 @@
 """Names the CLI and the sweeps understand: worlds (env factories) and algorithms (trainers).
 
 Worlds: ``grid-2x2``, ``grid-3x3``, ``maze``, ``maze-belief`` (the maze through
-`topo_nav_env.wrappers.BeliefStateWrapper`, acting on the most likely joint pose) and ``topo``
-(any map: the run option ``map`` names an ASCII map file or a JSON adjacency file).
+`topo_nav_env.wrappers.BeliefStateWrapper`, acting on the most likely joint pose), ``warehouse``
+(`topo_nav_env.warehouse_v0`: pairs of robots crossing single-width aisles) and ``topo`` (any map:
+the run option ``map`` names an ASCII map file or a JSON adjacency file).
+
+Team size: grid-3x3, warehouse and topo take a number of robots (``robots``, the world's
+``num_robots``; ``--robots N`` on the command line): grid-3x3 2 or 3, the warehouse 2 to 8, topo as
+many as the map defines. grid-2x2 and the maze worlds have a team of two. By default a world has
+two robots, topo those of its map (`check_robots`).
 
 Algorithms: the tabular learners of `cql_agents.team.ALGORITHMS` and the Stable-Baselines3
 baselines ``ppo-shared``, ``dqn-shared``, ``ppo-central``, ``dqn-central`` (the ``[sb3]`` extra).
@@ -17,6 +23,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import logging
 import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,12 +31,16 @@ from pathlib import Path
 from typing import Any
 
 from cql_agents.team import ALGORITHMS, TabularTeam
-from topo_nav_env import grid_v0, maze_v0, topo_v0
+from topo_nav_env import grid_v0, maze_v0, topo_v0, warehouse_v0
+from topo_nav_env.model import JointCounts, ModelTooLargeError, check_budget_bytes
 from topo_nav_env.planners import QMDP, QStarMLS
 from topo_nav_env.solve import optimal_q
 from topo_nav_env.wrappers import BeliefStateWrapper
 
-ENV_OPTIONS = ("map", "sensor_noise", "max_cycles")
+log = logging.getLogger(__name__)
+
+# ``model_budget_bytes``: the most memory a world's exact model may take (`TeamNavEnv`)
+ENV_OPTIONS = ("map", "sensor_noise", "max_cycles", "model_budget_bytes")
 RUN_OPTIONS = (
     "backend",
     "log_interval",
@@ -44,13 +55,26 @@ class UnknownName(ValueError):
 
 
 # ---------------------------------------------------------------------- worlds
+COMMON_OPTIONS = ("max_cycles", "model_budget_bytes")  # the env options every world takes
+
+
 @dataclass(frozen=True)
 class EnvEntry:
+    """A named world.
+
+    `build` makes a fresh copy from the env options and keyword arguments of the world module
+    (``num_robots`` among them for a world with `check_team`). `check_team` raises a
+    ValueError for a team size the world cannot take; None: a fixed team of two robots.
+    `default_robots`: the team size without ``--robots`` (None: the map's).
+    """
+
     name: str
     description: str
     build: Callable[..., Any]  # build(options: dict, **env_kwargs) -> ParallelEnv
     needs_map: bool = False
-    options: tuple[str, ...] = ("max_cycles",)  # the env options (`ENV_OPTIONS`) it takes
+    options: tuple[str, ...] = COMMON_OPTIONS  # the env options (`ENV_OPTIONS`) it takes
+    check_team: Callable[[int], object] | None = None
+    default_robots: int | None = 2
 
 
 def _grid(size: int) -> Callable[..., Any]:
@@ -61,11 +85,16 @@ def _grid(size: int) -> Callable[..., Any]:
 
 
 def _common(options: dict) -> dict:
-    return {"max_cycles": int(options["max_cycles"])} if "max_cycles" in options else {}
+    return {key: int(options[key]) for key in COMMON_OPTIONS if key in options}
 
 
-def _maze(options: dict, **kwargs):
-    return maze_v0.parallel_env(**_common(options), **kwargs)
+def _world(module: Any) -> Callable[..., Any]:
+    """The build function of a world module's `parallel_env` with the common options."""
+
+    def build(options: dict, **kwargs):
+        return module.parallel_env(**_common(options), **kwargs)
+
+    return build
 
 
 def _maze_belief(options: dict, **kwargs):
@@ -131,20 +160,33 @@ def load_map(path: str) -> dict:
 
 ENVS: dict[str, EnvEntry] = {
     "grid-2x2": EnvEntry("grid-2x2", "two robots swap corners of a 2x2 grid (Fig. 4)", _grid(2)),
-    "grid-3x3": EnvEntry("grid-3x3", "two robots swap corners of a 3x3 grid (Fig. 5)", _grid(3)),
-    "maze": EnvEntry("maze", "the oriented maze of Fig. 6, full observability", _maze),
+    "grid-3x3": EnvEntry(
+        "grid-3x3",
+        "two robots swap corners of a 3x3 grid (Fig. 5), or three cross it (--robots 3)",
+        _grid(3),
+        check_team=lambda n: grid_v0.routes(n, size=3),
+    ),
+    "maze": EnvEntry("maze", "the oriented maze of Fig. 6, full observability", _world(maze_v0)),
     "maze-belief": EnvEntry(
         "maze-belief",
         "the maze with noisy sensing and a Bayes filter (Fig. 7)",
         _maze_belief,
-        options=("max_cycles", "sensor_noise"),
+        options=(*COMMON_OPTIONS, "sensor_noise"),
+    ),
+    "warehouse": EnvEntry(
+        "warehouse",
+        "pairs of robots meet head-on in single-width aisles (--robots 2-8)",
+        _world(warehouse_v0),
+        check_team=warehouse_v0.routes,
     ),
     "topo": EnvEntry(
         "topo",
-        "any topological map (--map FILE)",
+        "any topological map (--map FILE), robots as the map defines",
         _topo,
         needs_map=True,
-        options=("map", "max_cycles"),
+        options=("map", *COMMON_OPTIONS),
+        check_team=topo_v0.check_num_robots,
+        default_robots=None,
     ),
 }
 
@@ -153,6 +195,28 @@ def env_entry(name: str) -> EnvEntry:
     if name not in ENVS:
         raise UnknownName(f"unknown env {name!r}; choose from {', '.join(ENVS)}")
     return ENVS[name]
+
+
+def check_robots(name: str, robots: Any) -> int | None:
+    """The team size of world `name` for `robots` (None: the world's default, `default_robots`);
+    a ValueError naming the world when it cannot take that many robots. On topo the map has the
+    last word: the world checks that it defines `robots` robots when it is built."""
+    entry = env_entry(name)
+    if robots is None:
+        return entry.default_robots
+    if isinstance(robots, bool) or not isinstance(robots, numbers.Integral):
+        raise ValueError(f"robots must be an integer, got {robots!r}")
+    robots = int(robots)
+    if entry.check_team is None:
+        if robots == 2:
+            return robots
+        takes = ", ".join(n for n, e in ENVS.items() if e.check_team is not None)
+        raise ValueError(f"env {name} has a team of 2 robots, not {robots} (--robots N: {takes})")
+    try:
+        entry.check_team(robots)
+    except ValueError as error:
+        raise ValueError(f"env {name} cannot take {robots} robots: {error}") from None
+    return robots
 
 
 def split_options(options: dict) -> tuple[dict, dict, dict]:
@@ -165,7 +229,8 @@ def split_options(options: dict) -> tuple[dict, dict, dict]:
 
 def check_env_options(name: str, options: dict) -> None:
     """A ValueError naming the option when world `name` does not take it or its value has the
-    wrong type (``max_cycles`` an integer >= 1, ``sensor_noise`` a number, ``map`` a path)."""
+    wrong type (``max_cycles`` an integer >= 1, ``sensor_noise`` a number, ``map`` a path,
+    ``model_budget_bytes`` a positive integer)."""
     entry = env_entry(name)
     for key in options:
         if key not in entry.options:
@@ -182,14 +247,36 @@ def check_env_options(name: str, options: dict) -> None:
             raise ValueError(f"env option sensor_noise must be a number, got {noise!r}")
     if "map" in options and not isinstance(options["map"], str | Path):
         raise ValueError(f"env option map must be a file name, got {options['map']!r}")
+    if "model_budget_bytes" in options:
+        check_budget_bytes(options["model_budget_bytes"])
 
 
-def make_env_fn(name: str, env_options: dict | None = None, **env_kwargs) -> Callable[[], Any]:
-    """A zero-argument factory of fresh copies of world `name` (options checked first)."""
+def world_name(name: str, robots: int | None) -> str:
+    """World `name`'s name with its team: ``-<N>robots`` added unless `robots` is the default."""
+    robots = check_robots(name, robots)
+    return name if robots == env_entry(name).default_robots else f"{name}-{robots}robots"
+
+
+def make_env_fn(
+    name: str, env_options: dict | None = None, *, robots: int | None = None, **env_kwargs
+) -> Callable[[], Any]:
+    """A zero-argument factory of fresh copies of world `name` with `robots` robots (None: the
+    world's default; `check_robots`), options checked first."""
     entry = env_entry(name)
     options = dict(env_options or {})
     check_env_options(name, options)
+    robots = check_robots(name, robots)
+    if robots is not None and entry.check_team is not None:
+        env_kwargs["num_robots"] = robots
     return functools.partial(entry.build, options, **env_kwargs)
+
+
+def joint_counts(
+    name: str, env_options: dict | None = None, *, robots: int | None = None
+) -> JointCounts:
+    """The joint game's sizes of world `name` (`TeamNavEnv.joint_counts`: states, joint actions,
+    estimated model memory), read from a fresh copy without asking for its exact model."""
+    return make_env_fn(name, env_options, robots=robots)().unwrapped.joint_counts()
 
 
 def base_model(env: Any):
@@ -198,8 +285,13 @@ def base_model(env: Any):
 
 
 def optimal_value(env: Any) -> float | None:
-    """V*(start) of the env's exact model (value iteration, cached per model), or None."""
-    model = base_model(env)
+    """V*(start) of the env's exact model (value iteration, cached per model); None without a
+    model, or with a warning when the model is over its memory budget (V* unavailable)."""
+    try:
+        model = base_model(env)
+    except ModelTooLargeError as error:
+        log.warning("V* is unavailable: %s", error)
+        return None
     if model is None:
         return None
     return float(optimal_q(model)[model.start_state].max())

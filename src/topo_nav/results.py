@@ -1,7 +1,7 @@
 """Aggregation of run directories into tables: the numbers behind ``paper.md`` and the figures.
 
-- `find_runs`, `group_runs`: the finished runs under an output directory, by world and by
-  (algorithm, budget);
+- `find_runs`, `group_runs`: the finished runs under an output directory, by world (env and
+  team) and by (algorithm, budget);
 - `curves`, `mean_band`, `t95`: mean and 95% confidence band over seeds of metrics columns;
 - `coordination_cell`, `stays_coordinated`, `table_row`, `compare_table`: one markdown table per
   world (steps to coordination, final success and collision rates, discounted return / V*,
@@ -58,14 +58,18 @@ def find_runs(out: str | Path) -> Runs:
 
 
 def group_runs(out: str | Path) -> dict[str, dict[tuple[str, int], Runs]]:
-    """``{env: {(algo, steps): [(run dir, summary), ...]}}`` in registry order."""
+    """``{world: {(algo, steps): [(run dir, summary), ...]}}``, worlds (`RunSpec.world`: the
+    env, and the team when it is not the env's default) in registry order, then by team size."""
     groups: dict[str, dict] = defaultdict(lambda: defaultdict(list))
-    for run_dir, summary in find_runs(out):
-        groups[summary.env][(summary.algo, summary.steps)].append((run_dir, summary))
-    algo_order = list(registry.ALGOS)
+    rank: dict[str, tuple[int, int]] = {}
     env_order = list(registry.ENVS)
+    for run_dir, summary in find_runs(out):
+        spec = summary.spec
+        groups[spec.world][(spec.algo, spec.steps)].append((run_dir, summary))
+        rank[spec.world] = (env_order.index(spec.env), spec.robots or 0)
+    algo_order = list(registry.ALGOS)
     ordered = {}
-    for world in sorted(groups, key=lambda w: env_order.index(w) if w in env_order else 99):
+    for world in sorted(groups, key=rank.__getitem__):
         keys = sorted(groups[world], key=lambda k: (algo_order.index(k[0]), k[1]))
         ordered[world] = {key: groups[world][key] for key in keys}
     return ordered

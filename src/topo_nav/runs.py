@@ -71,11 +71,11 @@ def _train_locked(spec: RunSpec, run_dir: Path, progress_bar: bool) -> RunSummar
     settings = run_settings(spec)
     family = registry.algo_entry(spec.algo).family
     map_sha256 = registry.map_sha256(env_options["map"]) if "map" in env_options else None
-    env_fn = registry.make_env_fn(spec.env, env_options)
+    env_fn = registry.make_env_fn(spec.env, env_options, robots=spec.robots)
     eval_env = env_fn()
     v_star = registry.optimal_value(eval_env)
     prepare_run_dir(run_dir)
-    references = reference_results(spec.env, env_options, settings)
+    references = reference_results(spec.env, env_options, spec.robots, settings)
     evaluator = Evaluator(eval_env, v_star, settings, references)
     training = TRAINERS[family](
         spec,
@@ -258,7 +258,7 @@ def load_run(
         )
     check_map(spec, summary)
     env_options, _, _ = registry.split_options(spec.options_dict)
-    env_fn = registry.make_env_fn(spec.env, env_options, **env_kwargs)
+    env_fn = registry.make_env_fn(spec.env, env_options, robots=spec.robots, **env_kwargs)
     if family == "tabular":
         policy = registry.tabular_class(spec.algo).load(path, env_fn())
     else:

@@ -1,10 +1,15 @@
 """`RunSpec`: everything one run's result depends on, and the run options it implies.
 
-A spec names a world, an algorithm, a seed, a step budget and options; its ``run_id``
-(``<env>_<algo>_s<seed>_n<steps>`` and, with options, a hash of them) names its directory.
+A spec names a world, an algorithm, a seed, a step budget, options and the number of robots; its
+``run_id`` (``<world>_<algo>_s<seed>_n<steps>`` and, with options, a hash of them) names its
+directory. The world is the env's name, followed by ``-<N>robots`` when the team is not the env's
+default (`registry.check_robots`: 2 robots, on topo those of the map), so runs of one env with
+different teams are different runs while those with the default team keep their ids; a spec
+written without ``robots`` (before teams could grow) reads as the default team.
 
 Options (``--set key=value`` on the command line) are split by `registry.split_options`: env
-options (``map``, ``sensor_noise``, ``max_cycles``) go to the world, run options to
+options (``map``, ``sensor_noise``, ``max_cycles``, ``model_budget_bytes``) go to the world, run
+options to
 `run_settings`, anything else is a hyperparameter of the algorithm. Run options: ``backend``
 (python|numba, tabular learners), ``log_interval`` (default steps/100), ``eval_interval``
 (default about steps/20, a multiple of the log interval), ``eval_episodes`` (20),
@@ -36,7 +41,8 @@ def _thaw(value: Any) -> Any:
 
 @dataclass(frozen=True)
 class RunSpec:
-    """Everything one run's result depends on. `options`: (key, value) pairs (or a dict)."""
+    """Everything one run's result depends on. `options`: (key, value) pairs (or a dict);
+    `robots`: the team size (None: the env's default, which `__post_init__` fills in)."""
 
     env: str
     algo: str
@@ -44,10 +50,12 @@ class RunSpec:
     steps: int
     # a dict is accepted too: `__post_init__` turns either into sorted (key, value) pairs
     options: tuple | dict = field(default=())
+    robots: int | None = None
 
     def __post_init__(self) -> None:
         registry.env_entry(self.env)
         registry.algo_entry(self.algo)
+        object.__setattr__(self, "robots", registry.check_robots(self.env, self.robots))
         for name in ("seed", "steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < (name == "steps"):
@@ -74,9 +82,14 @@ class RunSpec:
         return dict(self.options)
 
     @property
+    def world(self) -> str:
+        """The env's name, with ``-<N>robots`` when the team is not the env's default."""
+        return registry.world_name(self.env, self.robots)
+
+    @property
     def run_id(self) -> str:
-        """``<env>_<algo>_s<seed>_n<steps>`` and, with options, a hash of them."""
-        base = f"{self.env}_{self.algo}_s{self.seed}_n{self.steps}"
+        """``<world>_<algo>_s<seed>_n<steps>`` and, with options, a hash of them."""
+        base = f"{self.world}_{self.algo}_s{self.seed}_n{self.steps}"
         if not self.options:
             return base
         text = json.dumps([[k, _thaw(v)] for k, v in self.options], sort_keys=True)
@@ -85,6 +98,7 @@ class RunSpec:
     def to_dict(self) -> dict:
         return {
             "env": self.env,
+            "robots": self.robots,
             "algo": self.algo,
             "seed": self.seed,
             "steps": self.steps,
@@ -93,7 +107,15 @@ class RunSpec:
 
     @classmethod
     def from_dict(cls, data: dict) -> RunSpec:
-        return cls(data["env"], data["algo"], data["seed"], data["steps"], data.get("options", {}))
+        """The spec of `to_dict`'s output; without ``robots`` (older runs) the env's default."""
+        return cls(
+            data["env"],
+            data["algo"],
+            data["seed"],
+            data["steps"],
+            data.get("options", {}),
+            robots=data.get("robots"),
+        )
 
 
 def _int_option(run: dict, key: str, default: int) -> int:

@@ -1,11 +1,12 @@
 """`RunSummary`: what a finished run's ``summary.json`` holds, written and read key for key.
 
-`RunSummary.to_dict` writes the 26 keys of ``summary.json`` in their order; `RunSummary.from_dict`
+`RunSummary.to_dict` writes the 27 keys of ``summary.json`` in their order; `RunSummary.from_dict`
 reads them back, checking that the file holds an object whose values have the fields' types
 (a ValueError naming the key; a KeyError names a missing one). Keys added later may be missing
 (``references`` and ``steps_to_reference`` in runs written before the reference planners,
-``map_sha256`` and ``files`` in runs written before resume checked the files), so existing run
-directories load unchanged.
+``map_sha256`` and ``files`` in runs written before resume checked the files, ``robots`` in
+runs written before teams could grow: the env's default team), so existing run directories load
+unchanged.
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ class RunSummary:
     """One finished run.
 
     Attributes:
-        spec: the run's `RunSpec`; its ``run_id``, ``env``, ``algo``, ``seed`` and ``steps``
-            are properties here and are written beside it.
+        spec: the run's `RunSpec`; its ``run_id``, ``env``, ``robots``, ``algo``, ``seed`` and
+            ``steps`` are properties here and are written beside it.
         family: ``"tabular"`` (`cql_agents`) or ``"sb3"`` (Stable-Baselines3).
         hyperparameters: the algorithm's hyperparameters as trained, defaults filled in.
         settings: the run options with their defaults (`topo_nav.spec.run_settings`).
@@ -95,6 +96,10 @@ class RunSummary:
         return self.spec.env
 
     @property
+    def robots(self) -> int | None:
+        return self.spec.robots
+
+    @property
     def algo(self) -> str:
         return self.spec.algo
 
@@ -113,6 +118,7 @@ class RunSummary:
             "run_id": spec.run_id,
             "spec": spec.to_dict(),
             "env": spec.env,
+            "robots": spec.robots,
             "algo": spec.algo,
             "seed": spec.seed,
             "steps": spec.steps,

@@ -52,7 +52,7 @@ def _script() -> str:
 def test_envs_console_script():
     result = subprocess.run([_script(), "envs"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    for name in ("grid-2x2", "grid-3x3", "maze", "maze-belief", "topo"):
+    for name in ("grid-2x2", "grid-3x3", "maze", "maze-belief", "warehouse", "topo"):
         assert name in result.stdout
     assert "29,584" in result.stdout and "81" in result.stdout
 
@@ -61,7 +61,7 @@ def test_envs_in_process(capsys):
     code, out, _ = run(capsys, "envs")
     assert code == 0
     line = next(row for row in out.splitlines() if row.startswith("grid-2x2"))
-    assert line.split()[1:3] == ["16", "16"]
+    assert line.split()[1:4] == ["2", "16", "16"]
 
 
 def test_train_writes_files_and_columns(trained, capsys):

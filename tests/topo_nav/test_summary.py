@@ -14,7 +14,7 @@ from topo_nav.spec import RunSpec
 from topo_nav.summary import RunSummary
 
 KEYS = [
-    "run_id", "spec", "env", "algo", "seed", "steps", "family", "hyperparameters", "settings",
+    "run_id", "spec", "env", "robots", "algo", "seed", "steps", "family", "hyperparameters", "settings",
     "map_sha256",
     "versions", "machine", "optimal_value", "final_evaluation", "coordinated",
     "steps_to_coordination", "coordination_checked", "references", "steps_to_reference", "model",
