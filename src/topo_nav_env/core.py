@@ -5,6 +5,10 @@ model for the robots, start poses and goal nodes); the base validates it, builds
 exact `TabularModel`, and steps from the model's tables. One uniform draw per step from
 ``np_random`` picks the joint outcome of the (state, joint action) row, the same rule the batch
 stepper and the compiled learners use, so every stepper gives the same trajectory for one seed.
+
+An env pickles without its model: the world (map, motion table, starts, goals), the arguments and
+the simulation state, ``np_random`` included; the model comes back from the cache (or is rebuilt)
+on unpickling, and the copy continues the same trajectory.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from topo_nav_env.model import (
 from topo_nav_env.motion import MotionModel
 from topo_nav_env.render import ansi_frame, rgb_frame
 
+OBS_TYPES = ("pose", "one_hot", "coords")
 _INT_TYPES = frozenset(
     {int, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64}
 )
@@ -137,6 +142,61 @@ def _reward_codes(model: TabularModel) -> tuple[np.ndarray, list[float]]:
     return codes, rewards
 
 
+def pose_coordinates(world_map: TopologicalMap, motion: MotionModel) -> np.ndarray:
+    """Per pose ``(row, column, heading)`` in [0, 1], float32, shape (num_poses, 3).
+
+    On a map with grid cells: row / (rows - 1) and column / (columns - 1) of the grid (0 on a
+    single row or column); on a graph map: node / (num_nodes - 1) and 0. Heading: heading / 4
+    (N 0, E 0.25, S 0.5, W 0.75) for oriented motion, else 0.
+    """
+    nodes = motion.pose_node
+    if world_map.cells is not None and world_map.shape is not None:
+        cells = np.asarray(world_map.cells, dtype=np.float64)[nodes]
+        extent = np.maximum(np.asarray(world_map.shape, dtype=np.float64) - 1, 1)
+        place = cells / extent
+    else:
+        place = np.zeros((len(nodes), 2))
+        place[:, 0] = nodes / max(world_map.num_nodes - 1, 1)
+    per_node = motion.poses_per_node
+    heading = (np.arange(motion.num_poses) % per_node) / (4 if per_node == 4 else per_node)
+    return np.column_stack([place, heading]).astype(np.float32)
+
+
+class _Observer:
+    """What every robot observes of the joint pose, by ``obs_type`` (see `TeamNavEnv`)."""
+
+    def __init__(self, obs_type: str, world: World, num_robots: int) -> None:
+        counts = np.full(num_robots, world.motion.num_poses, dtype=np.int64)
+        self.obs_type = obs_type
+        self.space: gymnasium.spaces.MultiDiscrete | gymnasium.spaces.Box
+        if obs_type == "pose":
+            self.space = gymnasium.spaces.MultiDiscrete(counts)
+            self.state_space = gymnasium.spaces.Box(
+                0, counts - 1, shape=(num_robots,), dtype=np.int64
+            )
+            return
+        if obs_type == "one_hot":
+            self.offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            size = int(counts.sum())
+        else:
+            self.coords = pose_coordinates(world.map, world.motion)
+            size = 3 * num_robots
+        self.space = gymnasium.spaces.Box(0.0, 1.0, shape=(size,), dtype=np.float32)
+        self.state_space = self.space
+
+    def of_poses(self, poses: np.ndarray) -> np.ndarray:
+        """The observation of per-robot `poses` (read-only; "pose" returns `poses` itself)."""
+        if self.obs_type == "pose":
+            return poses
+        if self.obs_type == "one_hot":
+            obs = np.zeros(self.space.shape, dtype=np.float32)
+            obs[self.offsets + poses] = 1.0
+        else:
+            obs = self.coords[poses].ravel()
+        obs.flags.writeable = False
+        return obs
+
+
 class _StepTables:
     """What `TeamNavEnv.step` reads, built once per model and shared by its environments.
 
@@ -148,7 +208,7 @@ class _StepTables:
     equal outcomes are one shared object each, so the rows stay small and cache-friendly.
     """
 
-    def __init__(self, model: TabularModel) -> None:
+    def __init__(self, model: TabularModel, observer: _Observer) -> None:
         reward_codes, self.code_rewards = _reward_codes(model)
         num_outcomes = model.num_outcomes
         probs = model.next_probs.reshape(-1, num_outcomes)
@@ -162,6 +222,7 @@ class _StepTables:
         poses = np.asarray(model.decode(np.arange(model.num_states)), dtype=np.int64)
         poses.flags.writeable = False
         self.poses = poses
+        self.observer = observer
         self.obs: list[np.ndarray | None] = [None] * model.num_states
         self._floats: dict[float, float] = {}
         self._outcomes: dict[int, tuple] = {}
@@ -169,7 +230,7 @@ class _StepTables:
     def observation(self, state: int) -> np.ndarray:
         obs = self.obs[state]
         if obs is None:
-            obs = self.obs[state] = self.poses[state]  # a read-only view
+            obs = self.obs[state] = self.observer.of_poses(self.poses[state])
         return obs
 
     def outcome(self, code: int) -> tuple:
@@ -194,13 +255,17 @@ class _StepTables:
         return row
 
 
-_STEP_TABLES: weakref.WeakKeyDictionary[TabularModel, _StepTables] = weakref.WeakKeyDictionary()
+_STEP_TABLES: weakref.WeakKeyDictionary[TabularModel, dict[str, _StepTables]] = (
+    weakref.WeakKeyDictionary()
+)
 
 
-def _step_tables(model: TabularModel) -> _StepTables:
-    tables = _STEP_TABLES.get(model)
+def _step_tables(model: TabularModel, observer: _Observer) -> _StepTables:
+    """The step tables of `model` observed as ``observer.obs_type``, shared by its envs."""
+    per_type = _STEP_TABLES.setdefault(model, {})
+    tables = per_type.get(observer.obs_type)
     if tables is None:
-        tables = _STEP_TABLES[model] = _StepTables(model)
+        tables = per_type[observer.obs_type] = _StepTables(model, observer)
     return tables
 
 
@@ -222,6 +287,11 @@ class TeamNavEnv(ParallelEnv):
     - ``swap_collision`` (False): also count two robots crossing one edge in opposite directions;
     - ``gamma`` (0.95): the model's discount (for planning and learners);
     - ``render_mode``: None, "human" (prints text), "ansi" or "rgb_array";
+    - ``obs_type`` ("pose"): what each robot observes, and `state()` returns, of the joint pose:
+      "pose" the per-robot pose indices (``MultiDiscrete``, int64), "one_hot" the concatenation
+      of each robot's one-hot pose (float32 ``Box(0, 1)``, as long as the pose counts' sum),
+      "coords" each robot's normalised (row, column, heading) (float32 ``Box(0, 1)``, 3 values a
+      robot whatever the map's size; see `pose_coordinates`);
     - ``model_budget_bytes`` (None: half the available memory): the most memory the exact model
       may take; a larger one raises `topo_nav_env.model.ModelTooLargeError` with its estimate
       (`joint_counts()` gives the sizes without building it).
@@ -245,6 +315,7 @@ class TeamNavEnv(ParallelEnv):
         swap_collision: bool = False,
         gamma: float = 0.95,
         render_mode: str | None = None,
+        obs_type: str = "pose",
         model_budget_bytes: int | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -254,49 +325,62 @@ class TeamNavEnv(ParallelEnv):
             )
         if not isinstance(swap_collision, bool | np.bool_):
             raise ValueError(f"swap_collision must be True or False, got {swap_collision!r}")
+        if obs_type not in OBS_TYPES:
+            raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
         self.max_cycles = check_positive_int("max_cycles", max_cycles)
-        rewards = (
+        self._rewards = (
             check_finite("goal_reward", goal_reward),
             check_finite("collision_reward", collision_reward),
         )
-        gamma = check_gamma(gamma)
+        self._swap, self._gamma = bool(swap_collision), check_gamma(gamma)
         if model_budget_bytes is not None:
             check_budget_bytes(model_budget_bytes)
+        self.model_budget_bytes = model_budget_bytes
         self.render_mode = render_mode
+        self.obs_type = obs_type
         self.world = self._build_world()
         validate_world(self.world)
-        self.model = _cached_model(
-            self.world, rewards, bool(swap_collision), gamma, model_budget_bytes
-        )
 
         n = len(self.world.start_poses)
         self.possible_agents = [f"robot_{k}" for k in range(n)]
         self.agents: list[str] = []
-        pose_counts = np.asarray(self.model.pose_counts, dtype=np.int64)
-        self._observation_space = gymnasium.spaces.MultiDiscrete(pose_counts)
+        self._observer = _Observer(obs_type, self.world, n)
+        self._observation_space = self._observer.space
+        self.state_space = self._observer.state_space
         self._action_space: gymnasium.spaces.Discrete[np.int64] = gymnasium.spaces.Discrete(
             self.world.motion.num_actions
         )
-        self.state_space = gymnasium.spaces.Box(0, pose_counts - 1, shape=(n,), dtype=np.int64)
-
-        strides = np.cumprod((1,) + self.model.action_counts[::-1])[-2::-1]
-        num_actions = self.model.num_joint_actions
+        num_actions = int(self._action_space.n)
         self._action_tables = [
-            (agent, {a: int(a * stride) for a in range(int(self._action_space.n))})
-            for agent, stride in zip(self.possible_agents, strides, strict=True)
+            (agent, {a: a * num_actions ** (n - 1 - k) for a in range(num_actions)})
+            for k, agent in enumerate(self.possible_agents)
         ]
-        self._num_joint_actions = num_actions
-        tables = _step_tables(self.model)
-        self._tables = tables
-        self._rows, self._terminal = tables.rows, tables.terminal
-        self._initial_cdf = np.cumsum(self.model.initial).tolist()
-        self._initial_cdf[-1] = 1.0
+        self._num_joint_actions = num_actions**n
+        self._attach_tables()
         self.np_random, self._np_random_seed = seeding.np_random(None)
         self._uniforms: list[float] = []
         self._next_uniform = 0
         self._state = self.model.start_state
         self._cycles = 0
         self.last_collision = False
+
+    _REBUILT = ("model", "_tables", "_rows", "_terminal")  # what pickling leaves out
+
+    def _attach_tables(self) -> None:
+        """The exact model and its step tables: from the cache, else built."""
+        self.model = _cached_model(
+            self.world, self._rewards, self._swap, self._gamma, self.model_budget_bytes
+        )
+        tables = _step_tables(self.model, self._observer)
+        self._tables = tables
+        self._rows, self._terminal = tables.rows, tables.terminal
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in self._REBUILT}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._attach_tables()
 
     def _build_world(self) -> World:
         """The hook each world implements: its map, motion, starts and goals."""
@@ -307,7 +391,9 @@ class TeamNavEnv(ParallelEnv):
         return joint_counts([self.world.motion] * len(self.world.start_poses))
 
     # ------------------------------------------------------------------ spaces
-    def observation_space(self, agent: str) -> gymnasium.spaces.MultiDiscrete:
+    def observation_space(
+        self, agent: str
+    ) -> gymnasium.spaces.MultiDiscrete | gymnasium.spaces.Box:
         self._check_agent(agent)
         return self._observation_space
 
@@ -337,14 +423,17 @@ class TeamNavEnv(ParallelEnv):
         if seed is not None:
             self.np_random, self._np_random_seed = seeding.np_random(seed)
             self._uniforms, self._next_uniform = [], 0
-        state = bisect_right(self._initial_cdf, self._uniform())
+        self._uniform()  # the draw of the start state, the only one of the worlds' start law
+        state = self.model.start_state
         if options and "state" in options:
             state = self._state_option(options["state"])
         self._state, self._cycles = state, 0
         self.last_collision = False
         self.agents = self.possible_agents[:]
         obs = self._observation(state)
-        return dict.fromkeys(self.agents, obs), {agent: {} for agent in self.agents}
+        return dict.fromkeys(self.agents, obs), {
+            agent: {"collision": False} for agent in self.agents
+        }
 
     def _state_option(self, value) -> int:
         """``options["state"]``: a joint state index or a sequence of per-robot poses."""
@@ -427,7 +516,7 @@ class TeamNavEnv(ParallelEnv):
         return self._state
 
     def observation_of(self, state: int) -> np.ndarray:
-        """The joint pose every robot observes in joint state `state` (read-only)."""
+        """What every robot observes in joint state `state` (read-only)."""
         return self._observation(state)
 
     def get_sim_state(self) -> dict[str, Any]:
