@@ -150,8 +150,9 @@ class QStarMLS(_BeliefPlanner):
     """
 
     def most_likely_state(self, observations: dict[str, Any]) -> int:
-        """The most likely joint state: decoded from the observation with ``output="mls"``."""
-        if self.wrapper.output == "mls":
+        """The most likely joint state: decoded from the observation with ``output="mls"`` and
+        ``obs_type="pose"``, else the wrapper's."""
+        if self.wrapper.output == "mls" and self.wrapper.obs_type == "pose":
             poses = np.asarray(next(iter(observations.values())), dtype=np.int64)
             return int(poses @ self._strides)
         return self.wrapper.most_likely_state

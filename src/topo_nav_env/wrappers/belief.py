@@ -4,11 +4,16 @@ The paper's third experiment (section 5, Fig. 7): the robots are unsure of their
 because of sensor noise; they keep a belief over joint states and act on the most likely one.
 
 ```python
+import numpy as np
 from topo_nav_env import maze_v0
 from topo_nav_env.wrappers import BeliefStateWrapper
 
 env = BeliefStateWrapper(maze_v0.parallel_env(), sensor_noise=0.1, output="mls")
 obs, infos = env.reset(seed=0)      # obs: the most likely joint pose, in the base env's format
+
+# for neural-network learners: float32 observations and state
+env = BeliefStateWrapper(maze_v0.parallel_env(obs_type="one_hot"), 0.1, output="mls")
+env = BeliefStateWrapper(maze_v0.parallel_env(), 0.1, output="belief", belief_dtype=np.float32)
 ```
 
 ## Sensor model
@@ -18,8 +23,7 @@ At reset and after every step each robot's position reading is its true node wit
 exactly, so a reading is a pose index ``node * poses_per_node + heading`` of the robot's motion
 model. Robots' readings are independent. The joint reading is common to all robots (the paper's
 setting) and is given as per-robot pose indices in ``infos[agent]["sensor"]``; the true joint pose
-(per-robot pose indices) is in ``infos[agent]["true_state"]``, for evaluation only. ``state()``
-passes through to the base env and is the true global state too.
+(per-robot pose indices) is in ``infos[agent]["true_state"]``, for evaluation only.
 
 Sampling: one uniform ``u`` per robot and reading from the wrapper's own generator (drawn in
 blocks, ``rng.random(1024)``, like the base env's): ``u < noise`` picks neighbour number
@@ -78,16 +82,34 @@ NaN: the wrapper warns once per instance and restarts the belief from the readin
 prior, ``b ∝ O(z | s)`` with the termination conditioning; uniform over the states consistent with
 the termination flag if even that is empty).
 
-## Observations
-- ``output="mls"``: each agent's observation is the most likely joint pose (ties: lowest joint
-  index), in the base env's format and space (the decoded per-robot poses).
-- ``output="belief"``: the full joint belief, a read-only vector in
+## Observations and state
+The wrapper follows the base env's ``obs_type`` (`TeamNavEnv`; ``wrapper.obs_type``):
+
+- ``output="mls"``: each agent's observation is the most likely joint state (ties: lowest joint
+  index) encoded as the base env encodes a joint state, in the base env's observation space, one
+  read-only array shared by the agents: for ``obs_type="pose"`` the per-robot pose indices
+  (int64, ``MultiDiscrete``), for ``"one_hot"`` and ``"coords"`` the base env's float32 vector
+  (``Box(0, 1)``, ``env.unwrapped.observation_of(wrapper.most_likely_state)``).
+- ``output="belief"``: the full joint belief whatever the ``obs_type``, a read-only vector in
   ``Box(0, 1, (num_states,), belief_dtype)`` (29,584 entries for the maze), one fresh array per
   step shared by the agents; float64 by default, ``belief_dtype=np.float32`` for neural-network
-  learners (each probability rounded to float32, so the sum is 1 to float32 precision).
+  learners (each probability rounded to float32, so the sum is 1 to float32 precision; the filter
+  itself and ``wrapper.belief`` stay float64). ``belief_dtype`` is refused with ``"mls"``.
+
+These are the only outputs. ``state()`` is the most likely joint state in the base env's format
+(a new array in the base env's `state_space`, which is ``wrapper.state_space``) with either
+output: what the robots know, never the true state.
 
 Infos: the base env's, plus ``"sensor"`` and ``"true_state"`` (above), at reset and at every step
-alike, so reset and step infos carry the same keys whenever the base env's do.
+alike, so reset and step infos carry the same keys whenever the base env's do. Both are tuples of
+per-robot pose indices with every ``obs_type`` (``observation_of(model.encode(poses))`` gives
+them in the float formats).
+
+## Pickling
+A pickled wrapper holds the wrapped env (itself pickled without its model), the constructor's
+arguments and the sensor's and the filter's state (`get_sim_state`), not the model nor the filter
+tables: they are rebuilt on unpickling, and the copy continues the same trajectory, in this
+process or another (SB3's ``SubprocVecEnv``, RLlib's env runners).
 
 ``wrapper.belief`` (a copy of the full joint vector) and ``wrapper.most_likely_state`` (joint
 index) are always available after a reset.
@@ -124,8 +146,8 @@ class BeliefStateWrapper(BaseParallelWrapper):
     Args:
         env: a `TeamNavEnv` (any world) or a wrapper of one, as a ParallelEnv.
         sensor_noise: probability in [0, 1) that a robot's position reading is a neighbour node.
-        output: "mls" (observations are the most likely joint pose, in the base format) or
-            "belief" (observations are the joint belief vector).
+        output: "mls" (observations are the most likely joint state, in the base env's
+            ``obs_type`` format and space) or "belief" (observations are the joint belief vector).
         seed: seed of the sensor's random stream until ``reset(seed=...)`` re-seeds it.
         filter_noise: the noise the filter assumes (default: ``sensor_noise``).
         factored: True forces the per-robot filter (ValueError if the model does not factor),
@@ -170,6 +192,12 @@ class BeliefStateWrapper(BaseParallelWrapper):
                 f"BeliefStateWrapper needs an env with an exact model (a TeamNavEnv): "
                 f"{type(base).__name__} has no {', '.join(missing)}"
             )
+        obs_type = getattr(base, "obs_type", "pose")
+        if obs_type != "pose" and not hasattr(base, "observation_of"):
+            raise TypeError(
+                f"obs_type={obs_type!r} needs the env's observation_of(joint_state) to encode "
+                f"the most likely state: {type(base).__name__} has none"
+            )
         model, world = base.model, base.world
         lacking = [
             a
@@ -180,6 +208,7 @@ class BeliefStateWrapper(BaseParallelWrapper):
             raise TypeError(f"the env's exact model is incomplete: missing {', '.join(lacking)}")
 
         self.output = output
+        self.obs_type = obs_type
         self.metadata = env.metadata
         self.possible_agents = list(env.possible_agents)
         self._base = base
@@ -221,14 +250,44 @@ class BeliefStateWrapper(BaseParallelWrapper):
         self._warned = False
         self._filter_tables: dict[str, Any] | None = None
 
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict[str, Any]:
+        """The wrapped env (light itself), the constructor's arguments and the sensor's and the
+        filter's state: no model, no filter tables (rebuilt on unpickling)."""
+        return {
+            "env": self.env,
+            "args": {
+                "sensor_noise": self.sensor_noise,
+                "output": self.output,
+                "filter_noise": self.filter_noise,
+                "factored": self.factored,
+                "belief_dtype": self.belief_dtype,
+            },
+            "sensor": (self._sensor.rng.bit_generator.state, self._sensor.unread),
+            "filter": self._filter.get_state() if self._filter.most_likely >= 0 else None,
+            "warned": self._warned,
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        BeliefStateWrapper.__init__(self, state["env"], **state["args"])
+        if state["filter"] is not None:
+            self._restore_filter(state["filter"])
+        self._sensor.restore(*state["sensor"])
+        self._warned = bool(state["warned"])
+
     # ------------------------------------------------------------------ spaces
     @property
     def agents(self) -> list[str]:
         return self.env.agents
 
     def observation_space(self, agent: str) -> gymnasium.spaces.Space:
-        space = self.env.observation_space(agent)
+        space = self._base.observation_space(agent)
         return self._belief_space if self.output == "belief" else space
+
+    @property
+    def state_space(self) -> gymnasium.spaces.Space:
+        """The base env's `state_space`: `state` is the most likely state in its format."""
+        return self._base.state_space
 
     # ------------------------------------------------------------------ API
     def reset(
@@ -266,12 +325,7 @@ class BeliefStateWrapper(BaseParallelWrapper):
 
     def _outputs(self, obs: dict, infos: dict, reading, truth) -> tuple[dict, dict]:
         if self.output == "mls":
-            mls = self._filter.most_likely
-            value = self._obs_cache.get(mls)
-            if value is None:
-                value = np.asarray(self._decode(mls), dtype=np.int64)
-                value.flags.writeable = False
-                self._obs_cache[mls] = value
+            value = self._observation_of(self._filter.most_likely)
         else:
             value = self._filter.belief(self.belief_dtype)
             value.flags.writeable = False
@@ -279,6 +333,17 @@ class BeliefStateWrapper(BaseParallelWrapper):
             info["sensor"] = reading
             info["true_state"] = truth
         return dict.fromkeys(obs, value), infos
+
+    def _observation_of(self, state: int) -> np.ndarray:
+        """Joint state `state` in the base env's observation format (read-only)."""
+        if self.obs_type != "pose":
+            return self._base.observation_of(state)
+        value = self._obs_cache.get(state)
+        if value is None:
+            value = np.asarray(self._decode(state), dtype=np.int64)
+            value.flags.writeable = False
+            self._obs_cache[state] = value
+        return value
 
     def _decode(self, state: int) -> tuple[int, ...]:
         poses = self._poses_cache.get(state)
@@ -323,9 +388,10 @@ class BeliefStateWrapper(BaseParallelWrapper):
         return self._filter.most_likely
 
     def state(self) -> np.ndarray:
-        """The most likely joint pose: what the robots know of the state (learners key on it;
-        the true pose stays in ``infos[agent]["true_state"]``, for evaluation only)."""
-        return np.asarray(self._decode(self.most_likely_state), dtype=np.int64)
+        """The most likely joint state in the base env's format (`state_space`), a new array:
+        what the robots know of the state (learners key on it; the true pose stays in
+        ``infos[agent]["true_state"]``, for evaluation only)."""
+        return self._observation_of(self.most_likely_state).copy()
 
     # ------------------------------------------------------------------ simulation state
     @property
@@ -355,6 +421,12 @@ class BeliefStateWrapper(BaseParallelWrapper):
 
     def set_sim_state(self, state: dict[str, Any]) -> None:
         """Continue from `state` (a `get_sim_state` value; the base env keeps its own state)."""
+        self._restore_filter(state)
+        self._sensor.restore(state["bit_generator"], state["uniforms"])
+        self._warned = bool(state["warned"])
+
+    def _restore_filter(self, state: dict[str, Any]) -> None:
+        """Hold the belief of `state` (a `BeliefFilter.get_state` value) in the filter of its kind."""
         readings = tuple(int(r) for r in state["readings"])
         if len(readings) != len(self._strides):
             raise ValueError(
@@ -368,8 +440,6 @@ class BeliefStateWrapper(BaseParallelWrapper):
             target = self._factored
         target.set_state(state)
         self._filter = target
-        self._sensor.restore(state["bit_generator"], state["uniforms"])
-        self._warned = bool(state["warned"])
 
     def filter_tables(self) -> dict[str, Any]:
         """The sensor's and the filter's constant tables as flat arrays (built once), for a
