@@ -15,12 +15,15 @@ backend can read its numbers. The forms (the teams' defaults are in `docs/algori
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
 def _positive(name: str, value: float, allow_zero: bool = False) -> float:
-    if not isinstance(value, int | float) or isinstance(value, bool):
-        raise ValueError(f"{name} must be a number, got {value!r}")
+    """`value` as a float, or a ValueError naming `name` (NaN and infinities included: NaN
+    passes every comparison, so ``explore_start=nan`` would silently turn exploration off)."""
+    if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
     if value < 0 or (value == 0 and not allow_zero):
         bound = ">= 0" if allow_zero else "> 0"
         raise ValueError(f"{name} must be {bound}, got {value!r}")

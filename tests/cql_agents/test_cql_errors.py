@@ -27,6 +27,8 @@ def env():
         ({"epsilon_p": 0.0}, r"epsilon_p must be > 0"),
         ({"epsilon_p": 0.7}, r"epsilon_p must be in \(0, 0\.5\)"),
         ({"epsilon_c": -0.1}, r"epsilon_c must be >= 0"),
+        ({"epsilon_c": float("nan")}, r"epsilon_c must be a finite number, got nan"),
+        ({"epsilon_p": float("nan")}, r"epsilon_p must be a finite number, got nan"),
         ({"epsilon_scope": "pair"}, r"epsilon_scope must be 'state' or 'global'"),
         ({"tie_break": "random"}, r"tie_break must be one of \('value', 'uniform'\), got 'random'"),
     ],
@@ -71,6 +73,18 @@ COMMON = [
     ({"replay": 1.5}, r"replay must be an integer >= 0, got 1\.5"),
     ({"replay": True}, r"replay must be an integer >= 0, got True"),
     ({"buffer_size": 0}, r"buffer_size must be an integer >= 1, got 0"),
+    # NaN passes every comparison: explore_start=nan turned exploration off
+    ({"gamma": float("nan")}, r"gamma must be in \(0, 1\], got nan"),
+    ({"omega": float("nan")}, r"omega must be a finite number, got nan"),
+    ({"alpha": float("nan")}, r"alpha must be a finite number, got nan"),
+    ({"alpha": float("inf")}, r"alpha must be a finite number, got inf"),
+    ({"explore_start": float("nan")}, r"explore_start must be a finite number, got nan"),
+    ({"explore_scale": float("nan")}, r"explore_scale must be a finite number, got nan"),
+    ({"explore_scale": float("inf")}, r"explore_scale must be a finite number, got inf"),
+    ({"explore_power": float("nan")}, r"explore_power must be a finite number, got nan"),
+    ({"temperature_start": float("inf")}, r"temperature_start must be a finite number"),
+    ({"temperature_scale": float("nan")}, r"temperature_scale must be a finite number"),
+    ({"temperature_power": float("inf")}, r"temperature_power must be a finite number"),
 ]
 
 
@@ -83,9 +97,12 @@ def test_common_parameters(env, name, kwargs, match):
         ALGORITHMS[name](env, **kwargs)
 
 
-@pytest.mark.parametrize("beta", [-0.1, 1.5])
-def test_hysteretic_beta(env, beta):
-    with pytest.raises(ValueError, match=r"beta must be in \[0, 1\]"):
+@pytest.mark.parametrize(
+    ("beta", "match"),
+    [(-0.1, r"in \[0, 1\]"), (1.5, r"in \[0, 1\]"), (float("nan"), "a finite number")],
+)
+def test_hysteretic_beta(env, beta, match):
+    with pytest.raises(ValueError, match=rf"beta must be {match}, got {beta}"):
         HystereticQ(env, beta=beta)
 
 
