@@ -143,6 +143,24 @@ def test_shared_vec_env_shapes_dtypes_and_step_contract():
     venv.close()
 
 
+def test_shared_vec_env_without_render_mode_does_not_warn():
+    """SB3 warned "The `render_mode` attribute is not defined" for PettingZoo envs without
+    one (it is optional there); the VecEnv says None, and the copies' mode when they have one."""
+
+    class Bare(ToyEnv):
+        def __init__(self):
+            super().__init__()
+            del self.render_mode
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        venv = SharedVecEnv(Bare, n_envs=2)
+    assert venv.render_mode is None and venv.get_attr("render_mode") == [None] * 4
+    assert SharedVecEnv(lambda: grid2(render_mode="rgb_array")).render_mode == "rgb_array"
+
+
 def test_shared_truncation_sets_time_limit_and_terminal_observation():
     venv = SharedVecEnv(lambda: grid2(max_cycles=3, success_prob=0.0), n_envs=2)
     venv.seed(1)

@@ -13,6 +13,7 @@ one shared network serves every agent (independent learners with parameter shari
   observation, reward 0 and ``done=True`` each step (``infos[slot]["padded"] = True``), so every
   padded transition is a one-step episode with nothing to bootstrap and the batch keeps its shape.
 - A copy resets (autoreset) on the step its last agent is done.
+- ``render_mode`` is the copies' (None for envs that do not define it).
 """
 
 from __future__ import annotations
@@ -163,6 +164,9 @@ class SharedVecEnv(VecEnv):
             env.close()
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        if attr_name == "render_mode":  # optional in PettingZoo (None: no rendering); SB3's
+            # VecEnv reads it on construction and warns when it is missing
+            return [getattr(env, "render_mode", None) for env in self._copies(indices)]
         return [getattr(env, attr_name) for env in self._copies(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
