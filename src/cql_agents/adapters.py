@@ -15,11 +15,18 @@
   ``state_fn(env)`` replaces all three with a custom value (centralised like ``"state"``).
   Discrete, MultiDiscrete and small integer Box values are encoded densely; anything else is
   hashed into a table that grows as values are seen (one table per learner with
-  ``"observation"``: a robot's numbering depends on its own observations only). With
+  ``"observation"``: a robot's numbering depends on its own observations only), up to
+  ``max_states`` keys per table (`DEFAULT_MAX_STATES`; reaching it is an error). Keys hashed
+  from spaces that are not integer-valued (a float Box: continuous observations make about one
+  new key per step) get a warning when the adapter is made; a topo_nav world made with a float
+  ``obs_type`` is refused (the tabular learners need ``obs_type="pose"``). With
   ``"joint_observation"``, when every agent has the same observation space, observations that
   all agents share (the topo_nav worlds and the belief wrapper give every robot the joint pose)
   are keyed as one of them, other combinations are numbered after that range;
 - **masks**: ``obs["action_mask"]`` or ``info["action_mask"]`` when present.
+
+`keys(observations, insert=False)` looks keys up without numbering new ones (`predict`): an
+observation never seen gets `UNSEEN`.
 
 `predict(observations)` keys on exactly the observations it is given, never on the env's current
 state. On a bare topo_nav world (the env itself, not a wrapper) every robot observes the joint
@@ -27,11 +34,13 @@ pose, so all three choices give the model's joint-state index; the learn loop th
 ``env.joint_state`` (``keyed_by == "model"``, the fast path the compiled backend also uses). A
 wrapper (e.g. the belief wrapper) changes what the robots observe, so it never gets that path.
 AEC envs go through `pettingzoo.utils.aec_to_parallel` when their metadata says they are
-parallelizable.
+parallelizable; any other object with the ParallelEnv interface (`PARALLEL_API`) is used as it
+is, subclass of `ParallelEnv` or not (POGEMA's envs, for one).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -41,12 +50,20 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils import BaseParallelWrapper
 from pettingzoo.utils.conversions import aec_to_parallel, aec_to_parallel_wrapper
 
+from cql_agents.replay import check_count
+
 MAX_DENSE_STATES = 10_000_000
+DEFAULT_MAX_STATES = 1_000_000  # hashed state keys a table may number (`max_states`)
+UNSEEN = -1  # the key of an observation never seen (lookups without numbering: `predict`)
 _ABSENT = object()  # marks an agent without an observation
+# what the learners use of a ParallelEnv: an attribute, then methods
+PARALLEL_API = ("possible_agents", "reset", "step", "observation_space", "action_space")
 
 
-def as_parallel(env: Any) -> ParallelEnv:
-    """`env` itself if parallel; an AEC env converted when it is parallelizable."""
+def as_parallel(env: Any) -> Any:
+    """`env` itself if parallel (a `ParallelEnv`, or any object with its interface: the
+    attributes of `PARALLEL_API`, methods callable); an AEC env converted when it is
+    parallelizable."""
     if isinstance(env, ParallelEnv):
         return env
     if isinstance(env, AECEnv):
@@ -56,7 +73,15 @@ def as_parallel(env: Any) -> ParallelEnv:
                 "agents may not be steppable together, so it cannot be converted to a ParallelEnv"
             )
         return aec_to_parallel(env)
-    raise TypeError(f"expected a PettingZoo ParallelEnv or AECEnv, got {type(env).__name__}")
+    missing = [name for name in PARALLEL_API if not hasattr(env, name)]
+    missing += [f"{name}()" for name in PARALLEL_API[1:] if not callable(getattr(env, name, len))]
+    if missing:
+        raise TypeError(
+            f"expected a PettingZoo ParallelEnv or AECEnv (or an object with the ParallelEnv "
+            f"interface: {', '.join(PARALLEL_API)}), got {type(env).__name__}, which lacks "
+            f"{', '.join(missing)}"
+        )
+    return env
 
 
 def _integer_values(space: gymnasium.Space) -> tuple[np.ndarray, np.ndarray] | None:
@@ -78,7 +103,8 @@ def _integer_values(space: gymnasium.Space) -> tuple[np.ndarray, np.ndarray] | N
 
 
 class _DenseKey:
-    """Integer-valued observations raveled into 0..size-1 (first component most significant)."""
+    """Integer-valued observations raveled into 0..size-1 (first component most significant);
+    `find` is the same function (every key of the range is known)."""
 
     def __init__(self, low: np.ndarray, sizes: np.ndarray) -> None:
         self.low = [int(x) for x in low]
@@ -98,21 +124,49 @@ class _DenseKey:
             key += (int(x) - low) * stride
         return key
 
+    find = __call__
+
 
 class _HashedKey:
-    """Any hashable image of the observations, numbered in order of first sight."""
+    """Any hashable image of the observations, numbered in order of first sight, at most
+    `limit` of them (`label` names the values in the error); `find` numbers none (`UNSEEN`)."""
 
     size = None
 
-    def __init__(self) -> None:
+    def __init__(self, limit: int, label: str) -> None:
         self.index: dict = {}
+        self.limit, self.label = limit, label
 
     def __call__(self, values) -> int:
         key = _hashable(values)
         found = self.index.get(key)
         if found is None:
-            found = self.index[key] = len(self.index)
+            found = len(self.index)
+            if found >= self.limit:
+                raise ValueError(
+                    f"the state keys of {self.label} reached max_states={self.limit}: every "
+                    "distinct value is a new state (continuous observations make about one per "
+                    "step); discretise the observations or raise max_states"
+                )
+            self.index[key] = found
         return found
+
+    def find(self, values) -> int:
+        return self.index.get(_hashable(values), UNSEEN)
+
+    def load(self, keys: Any, name: str) -> None:
+        """The numbering saved by `EnvAdapter.key_tables` (table `name`), checked."""
+        if not isinstance(keys, list):
+            raise ValueError(f"the state-key table {name!r} is not a list")
+        if len(keys) > self.limit:
+            raise ValueError(
+                f"the state-key table {name!r} holds {len(keys)} keys, more than "
+                f"max_states={self.limit}"
+            )
+        index = {_decode(key): i for i, key in enumerate(keys)}
+        if len(index) != len(keys):
+            raise ValueError(f"the state-key table {name!r} numbers some key twice")
+        self.index = index
 
 
 def _hashable(value) -> Any:
@@ -139,11 +193,16 @@ def _encode(key) -> Any:
 
 
 def _decode(value) -> Any:
-    if isinstance(value, dict):
-        if "t" in value:
+    """The `_hashable` value `_encode` made of it; ValueError for anything `_encode` cannot
+    make (so a loaded table holds only hashable keys)."""
+    if isinstance(value, dict) and len(value) == 1:
+        if isinstance(value.get("t"), list):
             return tuple(_decode(v) for v in value["t"])
-        return bytes.fromhex(value["b"])
-    return value
+        if isinstance(value.get("b"), str):
+            return bytes.fromhex(value["b"])
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    raise ValueError(f"a saved state key holds {type(value).__name__} {value!r:.60}")
 
 
 def _observation_part(obs):
@@ -157,44 +216,64 @@ class _SharedKey:
     """All agents' observations as one key: the dense key of one of them when every agent
     observes the same value, numbered after that range otherwise (None for an absent agent)."""
 
-    def __init__(self, single: _DenseKey) -> None:
+    def __init__(self, single: _DenseKey, limit: int) -> None:
         self.single = single
         self.size = None
-        self.others = _HashedKey()
+        self.others = _HashedKey(limit, "the joint observations")
 
-    def __call__(self, values: list) -> int:
+    def _shared(self, values: list) -> bool:
         first = values[0]
         if first is not None and all(v is first for v in values):
-            return self.single(first)
-        if first is not None and all(v is not None and np.array_equal(v, first) for v in values):
-            return self.single(first)
+            return True
+        return first is not None and all(v is not None and np.array_equal(v, first) for v in values)
+
+    def __call__(self, values: list) -> int:
+        if self._shared(values):
+            return self.single(values[0])
         return self.single.size + self.others(values)
+
+    def find(self, values: list) -> int:
+        if self._shared(values):
+            return self.single(values[0])
+        found = self.others.find(values)
+        return UNSEEN if found == UNSEEN else self.single.size + found
 
 
 class EnvAdapter:
     """The integer view of a PettingZoo env that the tabular learners need.
 
     Args:
-        env: a ParallelEnv, or an AEC env whose metadata says it is parallelizable.
+        env: a ParallelEnv (or an object with its interface), or an AEC env whose metadata says
+            it is parallelizable.
         state_key: "observation", "joint_observation" or "state" (module docstring).
         state_fn: ``state_fn(env) -> value`` replaces the state key.
+        max_states: the most keys each hashed table numbers (module docstring).
     """
 
     def __init__(
         self,
         env: Any,
-        state_fn: Callable[[ParallelEnv], Any] | None = None,
+        state_fn: Callable[[Any], Any] | None = None,
         state_key: str = "observation",
+        max_states: int = DEFAULT_MAX_STATES,
     ) -> None:
         if state_key not in STATE_KEYS:
             raise ValueError(f"state_key must be one of {STATE_KEYS}, got {state_key!r}")
+        self.max_states = check_count("max_states", max_states, 1)
         self.env = as_parallel(env)
         self.agents: list[str] = list(self.env.possible_agents)
+        if not self.agents:
+            raise ValueError(f"{type(self.env).__name__} has no possible_agents")
         counts = []
         for agent in self.agents:
             space = self.env.action_space(agent)
             if not isinstance(space, gymnasium.spaces.Discrete):
                 raise TypeError(f"action space of {agent} must be Discrete, got {space}")
+            observed = self.env.observation_space(agent)
+            if not isinstance(observed, gymnasium.spaces.Space):
+                raise TypeError(
+                    f"observation_space({agent!r}) must return a gymnasium Space, got {observed!r}"
+                )
             counts.append(int(space.n))
         self.action_counts = tuple(counts)
         self.action_starts = tuple(int(self.env.action_space(a).start) for a in self.agents)
@@ -202,7 +281,8 @@ class EnvAdapter:
         self.num_joint_actions = int(np.prod(self.action_counts))
         self.state_fn = state_fn
         self.state_key_source = "state_fn" if state_fn is not None else state_key
-        base = self.env.unwrapped
+        # the innermost env (an env with the ParallelEnv interface need not have `unwrapped`)
+        self.base = base = getattr(self.env, "unwrapped", self.env)
         # the exact model of the world underneath (wrapped or not): ground truth for metrics
         self.model = getattr(base, "model", None) if hasattr(base, "joint_state") else None
         if state_fn is None and state_key == "state" and not self._implements_state():
@@ -216,11 +296,45 @@ class EnvAdapter:
         )
         self._keys = self._make_keys()
         self._absent: _HashedKey | None = None  # joint keys with agents gone (dense keys only)
+        self._check_integer_observations()
 
     # ------------------------------------------------------------------ state keys
+    def _check_integer_observations(self) -> None:
+        """Warn when keys are hashed from spaces that are not integer-valued (continuous
+        observations: the tables grow by about a row a step, up to `max_states`); refuse a
+        topo_nav world whose ``obs_type`` is a float format."""
+        if self.keyed_by in ("model", "state_fn"):
+            return
+        if self.keyed_by == "state":
+            spaces = {"env.state()": getattr(self.env, "state_space", None)}
+        else:
+            spaces = {agent: self.env.observation_space(agent) for agent in self.agents}
+        loose = [
+            f"{name}: {space}"
+            for name, space in spaces.items()
+            if space is not None and _integer_values(space) is None
+        ]
+        if not loose:
+            return
+        obs_type = getattr(self.base, "obs_type", "pose")
+        if obs_type != "pose":
+            raise ValueError(
+                f"this {type(self.base).__name__} has obs_type={obs_type!r} (float observations "
+                "for neural networks); the tabular learners key their tables on integer poses: "
+                "make the world with obs_type='pose' (the default)"
+            )
+        warnings.warn(
+            f"the state keys are hashed from observations that are not integer-valued "
+            f"({'; '.join(loose)}): every distinct value becomes a new state (continuous "
+            f"observations make about one per step), up to max_states={self.max_states} per "
+            "table; discretise the observations for tabular learning",
+            UserWarning,
+            stacklevel=4,
+        )
+
     def _bare_world(self) -> bool:
         model = self.model
-        if model is None or self.env is not self.env.unwrapped:
+        if model is None or self.env is not self.base:
             return False
         for a in self.agents:
             values = _integer_values(self.env.observation_space(a))
@@ -237,13 +351,17 @@ class EnvAdapter:
         # raises NotImplementedError just like ParallelEnv's
         if isinstance(env, aec_to_parallel_wrapper):
             env = env.aec_env.unwrapped
-        return type(env).state is not ParallelEnv.state and type(env).state is not AECEnv.state
+        state = getattr(type(env), "state", None)
+        return callable(state) and state is not ParallelEnv.state and state is not AECEnv.state
 
     def _dense(self, space) -> _DenseKey | None:
         dense = _integer_values(space) if space is not None else None
         if dense is not None and np.prod(dense[1].astype(float)) <= MAX_DENSE_STATES:
             return _DenseKey(*dense)
         return None
+
+    def _hashed(self, label: str) -> _HashedKey:
+        return _HashedKey(self.max_states, label)
 
     def _make_keys(self) -> list:
         """One key function per agent ("observation") or one for the team (the others)."""
@@ -252,29 +370,30 @@ class EnvAdapter:
             assert model is not None  # keyed_by "model" means an exact model (`_bare_world`)
             return [_DenseKey(np.zeros(model.num_robots), np.array(model.pose_counts))]
         if self.keyed_by == "state_fn":
-            return [_HashedKey()]
+            return [self._hashed("the state_fn values")]
         if self.keyed_by == "state":
-            return [self._dense(getattr(self.env, "state_space", None)) or _HashedKey()]
+            dense = self._dense(getattr(self.env, "state_space", None))
+            return [dense or self._hashed("env.state()")]
         spaces = [self.env.observation_space(a) for a in self.agents]
         if self.keyed_by == "observation":
             shared: dict[str, _DenseKey | None] = {}  # equal spaces share one (stateless) key
             keys = []
-            for space in spaces:
+            for agent, space in zip(self.agents, spaces, strict=True):
                 if repr(space) not in shared:
                     shared[repr(space)] = self._dense(space)
-                keys.append(shared[repr(space)] or _HashedKey())
+                keys.append(shared[repr(space)] or self._hashed(f"{agent}'s observations"))
             return keys
         if all(repr(space) == repr(spaces[0]) for space in spaces):
             single = self._dense(spaces[0])
             if single is not None:
-                return [_SharedKey(single)]
+                return [_SharedKey(single, self.max_states)]
         parts = [p for p in map(_integer_values, spaces) if p is not None]
         if len(parts) == len(spaces):
             low = np.concatenate([p[0] for p in parts])
             sizes = np.concatenate([p[1] for p in parts])
             if np.prod(sizes.astype(float)) <= MAX_DENSE_STATES:
                 return [_DenseKey(low, sizes)]
-        return [_HashedKey()]
+        return [self._hashed("the joint observations")]
 
     @property
     def per_agent(self) -> bool:
@@ -301,9 +420,10 @@ class EnvAdapter:
         key = self._keys[agent if self.per_agent else 0]
         return key.single.size if isinstance(key, _SharedKey) else key.size
 
-    def keys(self, observations: dict) -> list[int | None]:
+    def keys(self, observations: dict, insert: bool = True) -> list[int | None]:
         """Each agent's state key (None for an agent without an observation), from the
-        observations alone ("state" and `state_fn` keys read the adapter's env instead)."""
+        observations alone ("state" and `state_fn` keys read the adapter's env instead).
+        Without `insert`, hashed values never seen are not numbered: their key is `UNSEEN`."""
         if self.keyed_by == "observation":
             out: list[int | None] = []
             last_obs = last_fn = last = None
@@ -314,22 +434,27 @@ class EnvAdapter:
                     continue
                 obs = _observation_part(obs)
                 if obs is not last_obs or fn is not last_fn:  # agents often share one array
-                    last_obs, last_fn, last = obs, fn, fn(obs)
+                    last_obs, last_fn = obs, fn
+                    last = fn(obs) if insert else fn.find(obs)
                 out.append(last)
             return out
-        return [self.team_key(observations)] * len(self.agents)
+        return [self.team_key(observations, insert=insert)] * len(self.agents)
 
-    def team_key(self, observations: dict | None = None, state: Any = None) -> int:
+    def team_key(
+        self, observations: dict | None = None, state: Any = None, insert: bool = True
+    ) -> int:
         """The one key of the team's modes: from `observations` ("model", "joint_observation"),
-        from `state` when given, else from the adapter's env ("state", `state_fn`)."""
+        from `state` when given, else from the adapter's env ("state", `state_fn`); `insert` as
+        in `keys`."""
         key = self._keys[0]
+        number = key if insert else key.find
         if state is not None:
-            return key(state)
+            return number(state)
         if self.keyed_by == "state_fn":
             assert self.state_fn is not None  # keyed_by is "state_fn" only when one is given
-            return key(self.state_fn(self.env))
+            return number(self.state_fn(self.env))
         if self.keyed_by == "state":
-            return key(self.env.state())
+            return number(self.env.state())
         if self.keyed_by == "observation":
             raise ValueError("state_key='observation' keys every agent on its own: use keys()")
         if observations is None:
@@ -337,22 +462,32 @@ class EnvAdapter:
         if self.keyed_by == "model":
             for agent in self.agents:
                 if agent in observations:
-                    return key(_observation_part(observations[agent]))
+                    return number(_observation_part(observations[agent]))
             raise ValueError("observations are empty: the state key needs some agent's")
         if len(observations) < len(self.agents) and not isinstance(key, _SharedKey):
-            return self._key_with_absent_agents(observations)
+            return self._key_with_absent_agents(observations, insert)
         values: list[Any] = [  # None for an absent agent
             _observation_part(observations[a]) if a in observations else None for a in self.agents
         ]
         if isinstance(key, _DenseKey):
             return key(np.concatenate([np.ravel(v) for v in values]))
-        return key(values)
+        return number(values)
 
     def model_state(self) -> int:
         """The joint-state index of the world underneath (ground truth for metrics only)."""
-        return self.env.unwrapped.joint_state
+        return self.base.joint_state
 
-    def _key_with_absent_agents(self, observations: dict) -> int:
+    def known_keys(self, learner: int = 0) -> int:
+        """How many state keys learner `learner`'s tables may hold now: the dense range and
+        the keys numbered so far."""
+        key = self._keys[learner if self.per_agent else 0]
+        if isinstance(key, _HashedKey):
+            return len(key.index)
+        if isinstance(key, _SharedKey):
+            return key.single.size + len(key.others.index)
+        return key.size + (len(self._absent.index) if self._absent is not None else 0)
+
+    def _key_with_absent_agents(self, observations: dict, insert: bool) -> int:
         """Agents that left early have no observation: such joint keys are numbered apart.
 
         A dense key cannot say "absent", so these states are hashed (None for an absent agent)
@@ -366,9 +501,12 @@ class EnvAdapter:
         ]
         key = self._keys[0]
         if not isinstance(key, _DenseKey):
-            return key(values)
+            return key(values) if insert else key.find(values)
+        if not insert:
+            found = UNSEEN if self._absent is None else self._absent.find(values)
+            return UNSEEN if found == UNSEEN else key.size + found
         if self._absent is None:
-            self._absent = _HashedKey()
+            self._absent = self._hashed("the joint observations with agents absent")
         return key.size + self._absent(values)
 
     # ------------------------------------------------------------------ actions and masks
@@ -414,14 +552,20 @@ class EnvAdapter:
             if table.index
         }
 
-    def load_key_tables(self, tables: dict) -> None:
-        if "absent" in tables:
-            self._absent = _HashedKey()
+    def load_key_tables(self, tables: Any) -> None:
+        """The numbering `key_tables` saved; ValueError when it does not fit this env's keys
+        (a table name, a key that `key_tables` cannot have written, a key numbered twice, more
+        than `max_states` keys)."""
+        if not isinstance(tables, dict):
+            raise ValueError("the saved state-key tables are not a JSON object")
+        dense_joint = self.keyed_by == "joint_observation" and isinstance(self._keys[0], _DenseKey)
+        if "absent" in tables and dense_joint:
+            self._absent = self._hashed("the joint observations with agents absent")
         known = self._hashed_tables()
         for name, keys in tables.items():
             if name not in known:
                 raise ValueError(f"the saved state-key table {name!r} does not fit this env's keys")
-            known[name].index = {_decode(key): i for i, key in enumerate(keys)}
+            known[name].load(keys, name)
 
     def signature(self) -> dict:
         """What a saved model must match: agents, spaces and the state keys."""

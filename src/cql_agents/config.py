@@ -12,7 +12,7 @@ import numbers
 from dataclasses import dataclass
 from typing import Any
 
-from cql_agents.adapters import STATE_KEYS
+from cql_agents.adapters import DEFAULT_MAX_STATES, STATE_KEYS
 from cql_agents.replay import check_count
 from cql_agents.schedules import Epsilon, PowerDecay, StepSize
 
@@ -42,6 +42,7 @@ class TabularConfig:
     replay: int = 4
     buffer_size: int = 1_000_000
     state_key: str = "observation"
+    max_states: int = DEFAULT_MAX_STATES
 
     def __post_init__(self) -> None:
         gamma = self.gamma
@@ -59,6 +60,7 @@ class TabularConfig:
             )
         check_count("replay", self.replay, 0)
         check_count("buffer_size", self.buffer_size, 1)
+        check_count("max_states", self.max_states, 1)
         if self.state_key not in STATE_KEYS:
             raise ValueError(f"state_key must be one of {STATE_KEYS}, got {self.state_key!r}")
         self.schedules()  # the schedule objects check their own parameters

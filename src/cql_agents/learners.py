@@ -17,6 +17,10 @@ told only what the paper allows (the state key, the joint action played and its 
 Exploration is shared: with probability ``p_explore(n(s))`` the robot samples its own action from a
 Boltzmann distribution at temperature ``tau(n(s))`` over its own action values (for joint tables,
 ``q_k(s, b) = max over the others' actions of Q(s, b, .)``).
+
+Saved tables are checked before they are loaded (`table_specs`, `check_tables`): dtypes,
+shapes, index ranges, counts, finite values, so no file can make a learner or the compiled
+kernel (which has no bounds checks) index outside its tables.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from operator import itemgetter
 import numpy as np
 
 from cql_agents.bap import biased_play
-from cql_agents.replay import ReplayBuffer
+from cql_agents.replay import MAX_COUNT, ReplayBuffer, TableSpec, check_spec, check_values
 from cql_agents.schedules import Epsilon, PowerDecay, StepSize
 from cql_agents.streams import UniformStream
 
@@ -135,6 +139,13 @@ class TabularLearner:
     def _exploit(self, s: int, allowed, explore: bool) -> int:
         return self._greedy(self.own_values(s), allowed)
 
+    def unseen_action(self, allowed: Sequence[int] | None = None) -> int:
+        """The action for a state the tables do not hold (`predict` on an observation never
+        seen): uniform over the allowed actions, one draw of the stream; nothing is stored."""
+        if allowed is None:
+            allowed = range(self.num_own)
+        return allowed[int(self.stream() * len(allowed))]
+
     # ------------------------------------------------------------------ learning
     def observe(self, s: int, joint: int, reward: float, s2: int, terminated: bool) -> None:
         c = self.column(joint)
@@ -171,6 +182,14 @@ class TabularLearner:
         return self.step_size(n)
 
     # ------------------------------------------------------------------ state
+    def state_bytes(self) -> int:
+        """Bytes of one state's tables as arrays (`tables`, the compiled backend's records)."""
+        return 16 * self.width + 8
+
+    def buffer_bytes(self) -> int:
+        """Bytes of the replay buffer as arrays when full (0 without replay)."""
+        return self.buffer.full_bytes() if self.buffer is not None else 0
+
     def tables(self) -> dict[str, np.ndarray]:
         return {
             "q": np.asarray(self.q, dtype=float).reshape(-1, self.width),
@@ -178,6 +197,31 @@ class TabularLearner:
             "n_s": np.asarray(self.n_s, dtype=np.int64),
             **(self.buffer.tables() if self.buffer is not None else {}),
         }
+
+    def table_specs(self, rows: range) -> dict[str, TableSpec]:
+        """The dtype and shape of every table `tables` gives, with a number of states in
+        `rows` (what a saved file must hold before any of it is read)."""
+        specs: dict[str, TableSpec] = {
+            "q": (np.float64, (rows, self.width)),
+            "n_sa": (np.int64, (rows, self.width)),
+            "n_s": (np.int64, (rows,)),
+        }
+        if self.buffer is not None:
+            specs.update(self.buffer.table_specs())
+        return specs
+
+    def check_tables(self, tables: dict[str, np.ndarray], prefix: str = "") -> None:
+        """ValueError naming the table (`prefix` + name) unless `tables` (of `table_specs`'
+        dtypes and shapes) hold what `tables` could have given: one number of states for all,
+        finite Q-values, counts in ``[0, MAX_COUNT]``, replayed indices inside the tables."""
+        rows = len(tables["q"])
+        for name, spec in self.table_specs(range(rows, rows + 1)).items():
+            check_spec(prefix + name, tables[name].dtype, tables[name].shape, spec)
+        check_values(prefix + "q", tables["q"])
+        check_values(prefix + "n_sa", tables["n_sa"], 0, MAX_COUNT + 1)
+        check_values(prefix + "n_s", tables["n_s"], 0, MAX_COUNT + 1)
+        if self.buffer is not None:
+            self.buffer.check_tables(tables, rows, self.num_joint, prefix)
 
     def load_tables(self, tables: dict[str, np.ndarray]) -> None:
         self.q = tables["q"].tolist()
@@ -254,6 +298,36 @@ class CoordinatedQLearner(TabularLearner):
         out["history"] = hist
         out["global_min"] = np.array([self._global_min, self._at_global_min], dtype=np.int64)
         return out
+
+    def state_bytes(self) -> int:
+        return super().state_bytes() + 8 * self.m
+
+    def table_specs(self, rows: range) -> dict[str, TableSpec]:
+        return {
+            **super().table_specs(rows),
+            "history": (np.int64, (rows, self.m)),
+            "global_min": (np.int64, (2,)),
+        }
+
+    def check_tables(self, tables: dict[str, np.ndarray], prefix: str = "") -> None:
+        """Also: joint actions in the histories, each row's entries first (-1 pads the rest),
+        and for ``epsilon_scope="global"`` the least count and how many pairs have it."""
+        super().check_tables(tables, prefix)
+        hist = tables["history"]
+        check_values(prefix + "history", hist, -1, self.num_joint)
+        held = hist >= 0
+        if (held[:, 1:] & ~held[:, :-1]).any():
+            raise ValueError(f"{prefix}history has an entry after a -1 (the padding)")
+        low, count = (int(x) for x in tables["global_min"])
+        n_sa = tables["n_sa"]
+        if self.epsilon.scope == "global":
+            expected = (int(n_sa.min()), int((n_sa == n_sa.min()).sum())) if n_sa.size else (0, 0)
+            if (low, count) != expected:
+                raise ValueError(
+                    f"{prefix}global_min is {[low, count]}, the counts say {list(expected)}"
+                )
+        elif not 0 <= low <= MAX_COUNT or not 0 <= count <= MAX_COUNT:
+            raise ValueError(f"{prefix}global_min holds {[low, count]}, not counts")
 
     def load_tables(self, tables: dict[str, np.ndarray]) -> None:
         super().load_tables(tables)
@@ -337,8 +411,18 @@ class DistributedQLearner(IndependentQLearner):
             return chosen
         return self._greedy(self.q[s], allowed)
 
+    def state_bytes(self) -> int:
+        return super().state_bytes() + 8
+
     def tables(self) -> dict[str, np.ndarray]:
         return {**super().tables(), "policy": np.asarray(self.policy, dtype=np.int64)}
+
+    def table_specs(self, rows: range) -> dict[str, TableSpec]:
+        return {**super().table_specs(rows), "policy": (np.int64, (rows,))}
+
+    def check_tables(self, tables: dict[str, np.ndarray], prefix: str = "") -> None:
+        super().check_tables(tables, prefix)
+        check_values(prefix + "policy", tables["policy"], -1, self.num_own)
 
     def load_tables(self, tables: dict[str, np.ndarray]) -> None:
         super().load_tables(tables)

@@ -6,7 +6,8 @@ Logged every `log_interval` steps of `learn` (one plain dict per row, see `Logge
 |---|---|
 | `step` | env steps so far |
 | `episodes` | episodes finished so far |
-| `episode_return` | mean undiscounted team return of the episodes finished in the interval |
+| `episode_return` | mean undiscounted team return (the first agent's) of the episodes finished in the interval |
+| `episode_return/<agent>` | the same for each agent (one column per possible agent: they differ when the rewards are not shared) |
 | `cumulative_reward` | sum of the team reward (first agent's reward) over all steps |
 | `collisions` | steps in the interval whose info reported ``"collision": True`` |
 | `coordination_probability` | fraction of the interval's decisions (all robots) not taken by exploration: for CQL, the share played by BAP (the paper's curve) |
@@ -38,8 +39,13 @@ COLUMNS = (
 )
 
 
+def agent_return_column(agent: str) -> str:
+    """The column of `agent`'s mean episode return."""
+    return f"episode_return/{agent}"
+
+
 class Logger:
-    """Rows of metrics; `to_csv` writes them."""
+    """Rows of metrics; `to_csv` writes them (`COLUMNS`, then the per-agent return columns)."""
 
     def __init__(self) -> None:
         self.records: list[dict] = []
@@ -48,7 +54,8 @@ class Logger:
         self.records.append(row)
 
     def to_csv(self, path: str | Path) -> None:
-        write_csv(path, self.records)
+        extra = {key: None for row in self.records for key in row if key not in COLUMNS}
+        write_csv(path, self.records, COLUMNS + tuple(extra))
 
 
 def write_csv(
@@ -66,7 +73,8 @@ def write_csv(
 
 @dataclass
 class IntervalStats:
-    """Counters of one logging interval."""
+    """Counters of one logging interval. `agent_returns`: each agent's sum of the episodes'
+    returns, None while every agent's equals `returns_sum` (shared rewards)."""
 
     steps: int = 0
     decisions: int = 0
@@ -75,11 +83,18 @@ class IntervalStats:
     collisions: int = 0
     returns_sum: float = 0.0
     episodes: int = 0
+    agent_returns: dict[str, float] | None = None
 
-    def row(self, optimal_known: bool) -> dict:
+    def row(self, optimal_known: bool, agents: Sequence[str] = ()) -> dict:
+        """The interval's columns, with an `episode_return/<agent>` column for each of `agents`."""
         nan = math.nan
+        sums = self.agent_returns or dict.fromkeys(agents, self.returns_sum)
         return {
             "episode_return": self.returns_sum / self.episodes if self.episodes else nan,
+            **{
+                agent_return_column(agent): sums[agent] / self.episodes if self.episodes else nan
+                for agent in agents
+            },
             "collisions": self.collisions,
             "coordination_probability": self.coordinated / self.decisions
             if self.decisions
@@ -145,7 +160,7 @@ def evaluate(
     the belief wrapper the sensor's draws too), and their returns can be compared episode by
     episode. With ``reseed=False`` the first episode starts with ``env.reset(seed=seed)`` and the
     others continue the streams (``env.reset()``), as `cql_agents.fast.evaluate_compiled` does."""
-    model = getattr(env.unwrapped, "model", None)
+    model = getattr(getattr(env, "unwrapped", env), "model", None)
     gamma = gamma if gamma is not None else (model.gamma if model is not None else 0.95)
     returns, lengths, successes, collided = [], [], [], []
     for episode in range(episodes):

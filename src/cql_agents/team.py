@@ -4,21 +4,38 @@
 `CentralQ`), each built from its own seeded stream: ``SeedSequence(seed).spawn`` gives, in order,
 the env's seed, then per robot a learning stream and a `predict` stream. Subclasses only name their
 learner and add their own hyperparameters.
+
+Resources and input it guards (each a clear error, before any of it is used):
+
+- **table sizes**: the tables' bytes (as arrays: `save` and the compiled backend hold them so) are
+  estimated when the team is made and whenever hashed keys add states, and refused beyond
+  ``max_table_bytes`` (default `default_table_budget`: a quarter of the machine's memory) with
+  the estimate; hashed tables hold at most ``max_states`` keys (`cql_agents.adapters`);
+- **rewards**: non-finite ones are refused naming the agent; rewards that differ between
+  agents (a game that is not a team game) get a warning, once per team;
+- **model files** (`load`): the archive's declared sizes are checked before anything is read,
+  every member's header before its data, then every value (dtypes, shapes against the env's
+  spaces and the hyperparameters, index ranges, counts, finite values, the metadata's JSON
+  types); a file can neither choose the backend nor any option `save` does not write.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
 import time
+import warnings
 import zipfile
+import zlib
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cql_agents.adapters import EnvAdapter, as_parallel
+from cql_agents.adapters import DEFAULT_MAX_STATES, UNSEEN, EnvAdapter, as_parallel
 from cql_agents.config import (
     CQLConfig,
     DistributedQConfig,
@@ -36,10 +53,26 @@ from cql_agents.learners import (
 )
 from cql_agents.metrics import IntervalStats, Logger, optimal_action_mask
 from cql_agents.progress import ProgressLine
-from cql_agents.streams import UniformStream
+from cql_agents.replay import MAX_COUNT, TableSpec, check_count, check_spec
+from cql_agents.streams import BLOCK, UniformStream
 
 BACKENDS = ("python", "numba")
 _ABSENT = object()  # marks an agent without an observation
+META_SHARE = 8  # a model file's metadata may declare max_table_bytes / META_SHARE bytes (its
+# numpy string takes 4 bytes a character, the parsed JSON several times that)
+
+
+def default_table_budget() -> int:
+    """The default ``max_table_bytes``: a quarter of this machine's physical memory (2 GiB when
+    the system does not say)."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 4
+    except (AttributeError, ValueError, OSError):  # no sysconf (Windows) or no such name
+        return 2 << 30
+
+
+def _gib(size: float) -> str:
+    return f"{size / 2**30:,.2f} GiB"
 
 
 @dataclass
@@ -48,7 +81,9 @@ class TrainingState:
     and writes it too): the env's last observations and infos, whether it needs a (seeded)
     reset, the episode and reward counters, the optimal-action mask of the metric (None until
     the first `learn` on an env with an exact model) and the keys of an `act` awaiting its
-    `observe`."""
+    `observe`. `agent_returns` holds each agent's return of the episode in progress once some
+    step did not give every agent the first agent's reward (None until then: each agent's is
+    `episode_return`); `warned_rewards` whether that was warned of."""
 
     observations: dict = field(default_factory=dict)
     infos: dict = field(default_factory=dict)
@@ -58,6 +93,8 @@ class TrainingState:
     cumulative: float = 0.0
     optimal: np.ndarray | None = None
     pending_keys: list[int | None] | None = None
+    agent_returns: dict[str, float] | None = None
+    warned_rewards: bool = False
 
 
 class TabularTeam:
@@ -83,7 +120,15 @@ class TabularTeam:
             information, for comparison only; `predict` then needs ``state=``). See
             `cql_agents.adapters`.
         state_fn: ``state_fn(env) -> value`` replaces the state key (centralised, like "state").
+        max_states: the most state keys a hashed table numbers (keys of observations that are
+            not small integer spaces, see `cql_agents.adapters`); reaching it is an error.
+        max_table_bytes: refuse tables (estimated as arrays, replay buffers full) larger than
+            this; default `default_table_budget()`. Not saved with the model.
         backend: "python", or "numba" for envs with an exact model (needs the ``[fast]`` extra).
+
+    `predict` on an observation whose hashed key was never seen in training (so no table holds
+    it) plays a uniformly drawn allowed action (`TabularLearner.unseen_action`); it never grows
+    a table.
     """
 
     learner_class: type[TabularLearner] = TabularLearner
@@ -111,11 +156,18 @@ class TabularTeam:
         buffer_size: int = 1_000_000,
         state_key: str | None = None,
         state_fn: Callable | None = None,
+        max_states: int = DEFAULT_MAX_STATES,
+        max_table_bytes: int | None = None,
         backend: str = "python",
         **algorithm_options: Any,
     ) -> None:
         state_key = self.default_state_key if state_key is None else state_key
-        self.adapter = EnvAdapter(env, state_fn, state_key)
+        self.max_table_bytes = (
+            default_table_budget()
+            if max_table_bytes is None
+            else check_count("max_table_bytes", max_table_bytes, 1)
+        )
+        self.adapter = EnvAdapter(env, state_fn, state_key, max_states)
         self.env = self.adapter.env
         model = self.adapter.model
         if gamma is None:
@@ -138,6 +190,7 @@ class TabularTeam:
             replay=replay,
             buffer_size=buffer_size,
             state_key=state_key,
+            max_states=max_states,
             **algorithm_options,
         )
         self.step_size, self.explore, self.temperature = self.config.schedules()
@@ -149,6 +202,10 @@ class TabularTeam:
             self._make_learner(k, np.random.default_rng(seeds[1 + 2 * k]))
             for k in range(1 if self.central else len(self.adapter.agents))
         ]
+        rows = [self.adapter.num_states(k) or 0 for k in range(len(self.learners))]
+        self._check_table_bytes(rows)
+        for learner, count in zip(self.learners, rows, strict=True):
+            learner.ensure_states(count)
         self.predict_streams = [
             UniformStream(np.random.default_rng(seeds[2 + 2 * k]))
             for k in range(len(self.learners))
@@ -163,11 +220,12 @@ class TabularTeam:
         return {"seed": self.seed, **asdict(self.config)}
 
     def _make_learner(self, k: int, rng: np.random.Generator) -> TabularLearner:
+        """Learner `k` with no state yet (`__init__` checks the tables' size, then grows them)."""
         config = self.config
         return self.learner_class(
             k,
             self.adapter.action_counts,
-            self.adapter.num_states(k) or 0,
+            0,
             rng,
             config.gamma,
             config.q_init,
@@ -180,19 +238,54 @@ class TabularTeam:
         )
 
     # ------------------------------------------------------------------ acting
-    def _keys_of(self, observations: dict) -> list[int | None]:
+    def _keys_of(self, observations: dict, insert: bool = True) -> list[int | None]:
         """Each learner's state key of `observations` (CentralQ's one controller: the first
-        agent's), its tables grown to hold it."""
-        keys = self.adapter.keys(observations)
+        agent's), its tables grown to hold it; without `insert` nothing grows and a key the
+        tables do not hold is `UNSEEN`."""
+        keys = self.adapter.keys(observations, insert)
         if self.central:
             keys = [next((key for key in keys if key is not None), None)]
-        return self._grow(keys)
+        return self._grow(keys) if insert else self._held(keys)
+
+    def _held(self, keys: list[int | None]) -> list[int | None]:
+        """`keys`, with `UNSEEN` for those beyond their learner's tables (numbered by a direct
+        use of the adapter, say)."""
+        return [
+            UNSEEN if key is not None and key >= len(learner.q) else key
+            for learner, key in zip(self.learners, keys, strict=True)
+        ]
 
     def _grow(self, keys: list[int | None]) -> list[int | None]:
         for learner, key in zip(self.learners, keys, strict=True):
             if key is not None and key >= len(learner.q):
+                self._check_table_bytes(
+                    [key + 1 if other is learner else len(other.q) for other in self.learners]
+                )
                 learner.ensure_states(key + 1)
         return keys
+
+    def _check_table_bytes(self, rows: list[int]) -> None:
+        """ValueError with the estimate when the learners' tables, with ``rows[k]`` states for
+        learner k and full replay buffers, would take more than ``max_table_bytes``."""
+        per_state = [learner.state_bytes() for learner in self.learners]
+        buffers = sum(learner.buffer_bytes() for learner in self.learners)
+        total = sum(n * size for n, size in zip(rows, per_state, strict=True)) + buffers
+        if total <= self.max_table_bytes:
+            return
+        parts = [
+            f"{n:,} states x {size:,} bytes for robot {k}"
+            for k, (n, size) in enumerate(zip(rows, per_state, strict=True))
+        ]
+        if buffers:
+            parts.append(
+                f"{_gib(buffers)} of replay buffers (buffer_size={self.config.buffer_size:,})"
+            )
+        raise ValueError(
+            f"the learners' tables would take {_gib(total)} ({'; '.join(parts)}), more than "
+            f"max_table_bytes={self.max_table_bytes:,} ({_gib(self.max_table_bytes)}; default "
+            "a quarter of this machine's memory): lower the history length m, buffer_size or "
+            "max_states, use a smaller world, or raise max_table_bytes"
+        )
 
     def _allowed(self, agent: str, observations: dict, infos: dict | None) -> list[int] | None:
         mask = self.adapter.mask(agent, observations, infos)
@@ -212,7 +305,8 @@ class TabularTeam:
         live: list[str] | None = None,
     ) -> dict:
         """Actions of the agents in `observations` (and in `live`, the env's agents, if given:
-        a ParallelEnv's step may return the last observation of an agent that just left)."""
+        a ParallelEnv's step may return the last observation of an agent that just left); a key
+        `UNSEEN` (`predict` only) gets the learner's `unseen_action`."""
         starts = self.adapter.action_starts
         if live is not None and len(live) < len(observations):
             observations = {a: o for a, o in observations.items() if a in live}
@@ -220,7 +314,11 @@ class TabularTeam:
             key = keys[0]
             if key is None:
                 raise ValueError("no agent has an observation: CentralQ's state key needs one")
-            joint = self.learners[0].act(key, self._joint_allowed(observations, infos), explore)
+            controller, allowed = self.learners[0], self._joint_allowed(observations, infos)
+            if key == UNSEEN:
+                joint = controller.unseen_action(allowed)
+            else:
+                joint = controller.act(key, allowed, explore)
             own = self.adapter.own_actions(joint)
             return {
                 a: own[i] + starts[i]
@@ -235,7 +333,10 @@ class TabularTeam:
             if obs is _ABSENT or key is None:  # (a key is None only for an absent agent)
                 continue
             allowed = self._allowed(agent, observations, infos)
-            actions[agent] = learner.act(key, allowed, explore) + start
+            if key == UNSEEN:
+                actions[agent] = learner.unseen_action(allowed) + start
+            else:
+                actions[agent] = learner.act(key, allowed, explore) + start
         return actions
 
     def _joint_allowed(self, observations: dict, infos: dict | None) -> list[int] | None:
@@ -275,12 +376,44 @@ class TabularTeam:
         truncations: dict,
     ) -> None:
         """Learn from one transition (truncation bootstraps, termination does not)."""
+        self._check_rewards(rewards)
         keys = self.training.pending_keys
         if keys is None:
             keys = self._keys_of(observations)
         next_keys = self._keys_of(next_observations)
         self._update(keys, self.adapter.joint_index(actions), rewards, next_keys, terminations)
         self.training.pending_keys = None
+
+    def _check_rewards(self, rewards: dict) -> bool:
+        """Whether every agent got the first agent's reward; ValueError naming the agent for a
+        reward that is not a finite number, a warning (once per team) when rewards differ."""
+        first, differ = None, False
+        for agent, reward in rewards.items():
+            try:
+                finite = math.isfinite(reward)
+            except TypeError:
+                finite = False
+            if not finite:
+                raise ValueError(
+                    f"the reward of {agent} is {reward!r}: the learners need finite rewards"
+                )
+            if first is None:
+                first = reward
+            elif reward != first:
+                differ = True
+        if differ and not self.training.warned_rewards:
+            self.training.warned_rewards = True
+            listed = ", ".join(f"{agent}: {reward}" for agent, reward in rewards.items())
+            warnings.warn(
+                f"the agents' rewards differ ({listed}): {type(self).__name__} assumes a team "
+                "game with one common reward (each learner learns from its own agent's reward, "
+                "CentralQ from the first agent's); the logger's episode_return and "
+                "cumulative_reward are the first agent's, its episode_return/<agent> columns "
+                "each agent's",
+                UserWarning,
+                stacklevel=3,
+            )
+        return not differ and len(rewards) == len(self.adapter.agents)
 
     def _update(
         self,
@@ -337,9 +470,11 @@ class TabularTeam:
                 f"by {self.adapter.keyed_by!r} and uses the observations alone"
             )
         if state is not None:
-            keys = self._grow([self.adapter.team_key(state=state)] * len(self.learners))
+            keys = self._held(
+                [self.adapter.team_key(state=state, insert=False)] * len(self.learners)
+            )
         else:
-            keys = self._keys_of(observations)
+            keys = self._keys_of(observations, insert=False)
         streams = [learner.stream for learner in self.learners]
         if deterministic:
             for learner, stream in zip(self.learners, self.predict_streams, strict=True):
@@ -365,29 +500,38 @@ class TabularTeam:
         for name, value in (("total_timesteps", total_timesteps), ("log_interval", log_interval)):
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        model = self.adapter.model
+        # checked once (before the optimal-action mask, whose value iteration would not
+        # converge): the compiled kernel reads rewards from the model's table, not from `step`
+        if (
+            self.training.optimal is None
+            and model is not None
+            and not np.isfinite(model.next_rewards).all()
+        ):
+            raise ValueError(
+                "the world's reward table holds non-finite values: the learners need finite rewards"
+            )
         if self.backend == "numba":
             from cql_agents.fast import learn_compiled
 
             return learn_compiled(self, total_timesteps, callback, log_interval, progress_bar)
-        model = self.adapter.model
         if self.training.optimal is None and model is not None:
             self.training.optimal = optimal_action_mask(model)
-        env, adapter = self.env, self.adapter
-        if self.training.needs_reset:
-            self.training.observations, self.training.infos = env.reset(seed=self.env_seed)
-            self.training.needs_reset = False
-            self.training.episode_return, self.training.episodes, self.training.cumulative = (
-                0.0,
-                0,
-                0.0,
-            )
-        observations, infos = self.training.observations, self.training.infos
-        stats, start, tick = IntervalStats(), time.perf_counter(), time.perf_counter()
+        env, adapter, training = self.env, self.adapter, self.training
+        if training.needs_reset:
+            training.observations, training.infos = env.reset(seed=self.env_seed)
+            training.needs_reset = False
+            training.episode_return, training.episodes, training.cumulative = 0.0, 0, 0.0
+            if training.agent_returns is not None:
+                training.agent_returns = dict.fromkeys(adapter.agents, 0.0)
+        observations, infos = training.observations, training.infos
+        stats, start, tick = self._interval_stats(), time.perf_counter(), time.perf_counter()
         progress = ProgressLine(total_timesteps) if progress_bar else None
-        optimal = self.training.optimal
+        optimal = training.optimal
         learners, num_learners = self.learners, len(self.learners)
         decide, update, joint_index = self._decide, self._update, adapter.joint_index
-        world = env.unwrapped  # the exact model's true state: ground truth for the metric only
+        check_rewards = self._check_rewards
+        world = adapter.base  # the exact model's true state: ground truth for the metric only
         keys_of: Callable[[dict], list[int | None]]
         if adapter.keyed_by == "model":  # the joint pose every robot observes is the world's state
 
@@ -412,12 +556,21 @@ class TabularTeam:
             if optimal is not None and optimal[true_state, joint]:
                 stats.optimal += 1
             # `observe`, with the keys of the env being stepped
+            if not check_rewards(rewards) and training.agent_returns is None:
+                # from now on each agent's return is counted on its own (until now all equal
+                # the first agent's, the team return)
+                training.agent_returns = dict.fromkeys(adapter.agents, training.episode_return)
+                stats.agent_returns = dict.fromkeys(adapter.agents, stats.returns_sum)
             next_keys = keys_of(next_observations)
             update(keys, joint, rewards, next_keys, terminations)
             keys = next_keys
             reward = next(iter(rewards.values()))
-            self.training.episode_return += reward
-            self.training.cumulative += reward
+            training.episode_return += reward
+            training.cumulative += reward
+            agent_returns = training.agent_returns
+            if agent_returns is not None:
+                for agent, own in rewards.items():
+                    agent_returns[agent] += own
             stats.steps += 1
             for info in infos.values():
                 if info.get("collision", False):
@@ -426,31 +579,42 @@ class TabularTeam:
             observations = next_observations
             self.num_timesteps += 1
             if not env.agents:
-                stats.returns_sum += self.training.episode_return
+                stats.returns_sum += training.episode_return
                 stats.episodes += 1
-                self.training.episodes += 1
-                self.training.episode_return = 0.0
+                if agent_returns is not None:
+                    assert stats.agent_returns is not None  # both are set together
+                    for agent, total in agent_returns.items():
+                        stats.agent_returns[agent] += total
+                    training.agent_returns = dict.fromkeys(adapter.agents, 0.0)
+                training.episodes += 1
+                training.episode_return = 0.0
                 observations, infos = env.reset()
                 keys = keys_of(observations)
             if self.num_timesteps % log_interval == 0:
                 now = time.perf_counter()
                 row = self.log_row(stats, now - start, stats.steps / max(now - tick, 1e-9))
-                stats, tick = IntervalStats(), now
+                stats, tick = self._interval_stats(), now
                 if progress:
                     progress.update(self.num_timesteps)
                 if callback is not None and callback(row) is False:
                     break
-        self.training.observations, self.training.infos = observations, infos
+        training.observations, training.infos = observations, infos
         if progress:
             progress.close()
         return self
+
+    def _interval_stats(self) -> IntervalStats:
+        """Zeroed counters of a logging interval (each agent's returns too once they differ)."""
+        if self.training.agent_returns is None:
+            return IntervalStats()
+        return IntervalStats(agent_returns=dict.fromkeys(self.adapter.agents, 0.0))
 
     def log_row(self, stats: IntervalStats, wall: float, rate: float) -> dict:
         row = {
             "step": self.num_timesteps,
             "episodes": self.training.episodes,
             "cumulative_reward": self.training.cumulative,
-            **stats.row(self.training.optimal is not None),
+            **stats.row(self.training.optimal is not None, self.adapter.agents),
             "wall_time": wall,
             "steps_per_second": rate,
         }
@@ -481,28 +645,63 @@ class TabularTeam:
 
     @classmethod
     def load(cls, path: str | Path, env: Any, **overrides) -> TabularTeam:
-        """A model saved by `save`, bound to `env` (which must have the same agents and spaces)."""
+        """A model saved by `save`, bound to `env` (which must have the same agents and spaces).
+
+        `overrides` replace saved hyperparameters or set the options `save` does not write
+        (``backend``, ``max_table_bytes``). Nothing of the file is used before it is checked
+        (module docstring); a file that fails a check is a ValueError naming the array or field.
+        """
+        budget = (
+            default_table_budget()
+            if overrides.get("max_table_bytes") is None
+            else check_count("max_table_bytes", overrides["max_table_bytes"], 1)
+        )
         try:
-            with np.load(path, allow_pickle=False) as data:
-                meta = json.loads(str(data["meta"]))
-                arrays = {name: data[name] for name in data.files if name != "meta"}
-            if not isinstance(meta, dict) or not {"hyperparameters", "signature"} <= meta.keys():
-                raise ValueError("its metadata lacks hyperparameters or signature")
-        except (
-            OSError,
-            EOFError,
-            ValueError,
-            KeyError,
-            zipfile.BadZipFile,
-            json.JSONDecodeError,
-        ) as error:
+            archive = zipfile.ZipFile(path)
+        except (OSError, zipfile.BadZipFile) as error:
             raise ValueError(f"{path} is not a saved topo-nav model: {error}") from None
-        if meta.get("class") != cls.__name__:
-            raise ValueError(f"{path} holds a {meta.get('class')} model, not a {cls.__name__}")
-        # files saved before a hyperparameter existed were made with its old behaviour
-        hyper = {**cls.saved_before, **meta["hyperparameters"], **overrides}
-        team = cls(env, **hyper)
-        saved, current = dict(meta["signature"]), team.adapter.signature()
+        with archive:
+            try:
+                file = _ModelFile(archive, budget)
+                text = file.read("meta", max_bytes=budget // META_SHARE)
+                if text.dtype.kind != "U" or text.shape != ():
+                    raise ValueError(f"its meta is a {text.dtype} array, not a JSON string")
+                meta = _check_meta(json.loads(str(text)))
+            except (*_READ_ERRORS, json.JSONDecodeError) as error:
+                raise ValueError(f"{path} is not a saved topo-nav model: {error}") from None
+            if meta["class"] != cls.__name__:
+                raise ValueError(f"{path} holds a {meta['class']} model, not a {cls.__name__}")
+            saved_hyper = meta["hyperparameters"]
+            allowed = {"seed", *(f.name for f in fields(cls.config_class))}
+            unknown = sorted(set(saved_hyper) - allowed)
+            if unknown:
+                raise ValueError(
+                    f"{path}: its hyperparameters hold {unknown}, which {cls.__name__}.save does "
+                    "not write (pass options such as backend to load itself)"
+                )
+            seed = saved_hyper.get("seed")
+            if seed is not None and (
+                not isinstance(seed, int) or isinstance(seed, bool) or seed < 0
+            ):
+                raise ValueError(f"{path}: its seed {seed!r} is not a non-negative integer")
+            # files saved before a hyperparameter existed were made with its old behaviour
+            hyper = {**cls.saved_before, **saved_hyper, **overrides}
+            try:
+                team = cls(env, **hyper)
+            except (TypeError, ValueError) as error:
+                raise ValueError(
+                    f"{path}: its hyperparameters (with the overrides {sorted(overrides)}) do "
+                    f"not make a {cls.__name__}: {error}"
+                ) from None
+            team._check_signature(path, meta["signature"], hyper)
+            try:
+                team._load_state(file, meta)
+            except _READ_ERRORS as error:
+                raise ValueError(f"{path}: {error}") from None
+        return team
+
+    def _check_signature(self, path: str | Path, saved: dict, hyper: dict) -> None:
+        saved, current = dict(saved), self.adapter.signature()
         if isinstance(saved.get("num_states"), int | None):  # files from before per-robot keys
             saved["num_states"] = [saved.get("num_states")]
         if saved.get("keyed_by") in ("observations", "state") and "state_key" not in hyper:
@@ -518,17 +717,148 @@ class TabularTeam:
                     f"{path} was saved for another env: its {field_name} is "
                     f"{saved.get(field_name)!r}, this env's is {current[field_name]!r}"
                 )
-        for k, learner in enumerate(team.learners):
+
+    def _load_state(self, file: _ModelFile, meta: dict) -> None:
+        """Key tables, tables, streams and counters of a checked `meta` and its `file`: every
+        array's header is checked against the learners' specs before its data is read, its
+        values before the learners see them."""
+        self.adapter.load_key_tables(meta["state_keys"])
+        adapter = self.adapter
+        tables_of = range(len(adapter.agents)) if self.central and adapter.per_agent else None
+        ranges = []
+        for k in range(len(self.learners)):
+            known = max(adapter.known_keys(i) for i in (tables_of or [k]))
+            low = adapter.num_states(k) or 0
+            ranges.append(range(low, max(low, known) + 1))
+        self._check_table_bytes([rows.stop - 1 for rows in ranges])
+        specs = [
+            {f"robot{k}/{name}": spec for name, spec in learner.table_specs(rows).items()}
+            for k, (learner, rows) in enumerate(zip(self.learners, ranges, strict=True))
+        ]
+        unexpected = sorted(file.names() - {"meta"} - {n for spec in specs for n in spec})
+        if unexpected:
+            raise ValueError(f"it holds arrays this {type(self).__name__} has not: {unexpected}")
+        for k, (learner, spec) in enumerate(zip(self.learners, specs, strict=True)):
             prefix = f"robot{k}/"
-            learner.load_tables(
-                {n[len(prefix) :]: a for n, a in arrays.items() if n.startswith(prefix)}
+            tables = {name[len(prefix) :]: file.read(name, spec[name]) for name in spec}
+            learner.check_tables(tables, prefix)
+            learner.load_tables(tables)
+        for name, streams in (
+            ("streams", [learner.stream for learner in self.learners]),
+            ("predict_streams", self.predict_streams),
+        ):
+            if len(meta[name]) != len(streams):
+                raise ValueError(f"its {name} hold {len(meta[name])} states, not {len(streams)}")
+            for k, (stream, state) in enumerate(zip(streams, meta[name], strict=True)):
+                _set_stream(stream, state, f"{name}[{k}]")
+        self.num_timesteps = meta["num_timesteps"]
+        self.logger.records = meta["logger"]
+
+
+# what reading a model file may raise on a corrupt or crafted one (and the checks' ValueError)
+_READ_ERRORS = (
+    OSError,
+    EOFError,
+    ValueError,
+    KeyError,
+    RecursionError,
+    NotImplementedError,  # a zip member's compression method
+    RuntimeError,  # an encrypted zip member
+    zipfile.BadZipFile,
+    zlib.error,
+)
+
+
+class _ModelFile:
+    """The members of a saved model's zip archive, each read only after its declared size was
+    checked: the archive's total against the budget, then each member's npy header (dtype and
+    shape, against what the model needs) and its declared size against that header."""
+
+    def __init__(self, archive: zipfile.ZipFile, budget: int) -> None:
+        self.archive = archive
+        self.members = {info.filename: info for info in archive.infolist()}
+        total = sum(info.file_size for info in archive.infolist())
+        if total > budget:
+            raise ValueError(
+                f"its members declare {total:,} bytes uncompressed, more than "
+                f"max_table_bytes={budget:,}"
             )
-            learner.stream.set_state(meta["streams"][k])
-            team.predict_streams[k].set_state(meta["predict_streams"][k])
-        team.adapter.load_key_tables(meta.get("state_keys", {}))
-        team.num_timesteps = meta["num_timesteps"]
-        team.logger.records = meta["logger"]
-        return team
+
+    def names(self) -> set[str]:
+        return {name.removesuffix(".npy") for name in self.members}
+
+    def read(self, name: str, spec: TableSpec | None = None, max_bytes: int | None = None):
+        """Array `name`, its header checked against `spec` (or its size against `max_bytes`)
+        before its data is decompressed."""
+        info = self.members.get(f"{name}.npy")
+        if info is None:
+            raise ValueError(f"it has no array {name}")
+        with self.archive.open(info) as handle:
+            version = np.lib.format.read_magic(handle)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(handle)
+            elif version == (2, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(handle)
+            else:
+                raise ValueError(f"array {name} has npy format version {version}, not 1.0 or 2.0")
+            size = handle.tell() + dtype.itemsize * math.prod(shape)
+        if dtype.hasobject:
+            raise ValueError(f"array {name} holds Python objects")
+        if spec is not None:
+            check_spec(name, dtype, shape, spec)
+        if max_bytes is not None and size > max_bytes:
+            raise ValueError(f"array {name} takes {size:,} bytes, more than {max_bytes:,}")
+        if info.file_size != size:
+            raise ValueError(f"array {name} declares {info.file_size:,} bytes, its header {size:,}")
+        with self.archive.open(info) as handle:
+            return np.lib.format.read_array(handle, allow_pickle=False)
+
+
+def _check_meta(meta: Any) -> dict:
+    """`meta` if it has the JSON types `save` writes (ValueError naming the field); the
+    hyperparameters' values and the streams' states are checked where they are used."""
+    if not isinstance(meta, dict):
+        raise ValueError("its metadata is not a JSON object")
+    meta = {"state_keys": {}, **meta}
+    expected = {
+        "class": str,
+        "hyperparameters": dict,
+        "signature": dict,
+        "num_timesteps": int,
+        "streams": list,
+        "predict_streams": list,
+        "logger": list,
+        "state_keys": dict,
+    }
+    for name, kind in expected.items():
+        if name not in meta:
+            raise ValueError(f"its metadata lacks {name}")
+        if not isinstance(meta[name], kind) or isinstance(meta[name], bool):
+            raise ValueError(f"its metadata's {name} is not a JSON {kind.__name__}")
+    if not 0 <= meta["num_timesteps"] <= MAX_COUNT:
+        raise ValueError(f"its metadata's num_timesteps is {meta['num_timesteps']}")
+    scalar = int | float | str | bool | None
+    for i, row in enumerate(meta["logger"]):
+        if not isinstance(row, dict) or not all(isinstance(v, scalar) for v in row.values()):
+            raise ValueError(f"its metadata's logger row {i} is not an object of numbers")
+    return meta
+
+
+def _set_stream(stream: UniformStream, state: Any, name: str) -> None:
+    """`stream.set_state(state)` for a saved `state`, checked: its unread draws in [0, 1) (an
+    index is ``int(u * n)``), at most a block, and a state of the stream's bit generator."""
+    rest = state.get("rest") if isinstance(state, dict) else None
+    if not isinstance(rest, list) or len(rest) > BLOCK:
+        raise ValueError(f"{name} has no list of at most {BLOCK} unread draws")
+    for u in rest:
+        if not isinstance(u, float) or not 0.0 <= u < 1.0:
+            raise ValueError(f"{name} holds the draw {u!r}, not a float in [0, 1)")
+    try:
+        stream.set_state(state)
+    except (TypeError, ValueError, KeyError) as error:
+        raise ValueError(
+            f"{name} is not a state of {type(stream.rng.bit_generator).__name__}: {error!r}"
+        ) from None
 
 
 def _json_default(value: Any) -> Any:

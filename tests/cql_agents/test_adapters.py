@@ -249,6 +249,7 @@ def test_topo_nav_keys_are_model_indices():
         assert adapter.num_states() == env.model.num_states
 
 
+@pytest.mark.filterwarnings("ignore:the state keys are hashed")
 def test_hashed_observations_grow_the_table():
     env = ChainEnv(length=6, obs="float")
     model = CQL(env, seed=0)
@@ -363,6 +364,7 @@ def test_agents_that_leave_early(cls):
         assert len(own.learners[0].q) == len(own.learners[1].q) == 4
 
 
+@pytest.mark.filterwarnings("ignore:the state keys are hashed")
 @pytest.mark.parametrize(
     "kwargs",
     [{"obs": "float"}, {"leave_early": True, "state_key": "joint_observation"}],

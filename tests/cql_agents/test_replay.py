@@ -103,7 +103,9 @@ def test_save_load_keeps_the_ring_and_its_order(tmp_path):
 def test_load_refuses_a_buffer_larger_than_buffer_size(tmp_path):
     team = CentralQ(grid_v0.parallel_env(size=2), seed=0, replay=1, buffer_size=50).learn(200)
     team.save(tmp_path / "m.npz")
-    with pytest.raises(ValueError, match=r"holds 50 transitions, more than buffer_size=20"):
+    with pytest.raises(
+        ValueError, match=r"robot0/replay_s has shape \(50,\), expected \(0\.\.20\)"
+    ):
         CentralQ.load(tmp_path / "m.npz", env=grid_v0.parallel_env(size=2), buffer_size=20)
 
 
