@@ -4,6 +4,7 @@ observation format of a topo_nav world is refused with what to do."""
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
 
@@ -98,8 +99,6 @@ def test_a_huge_history_is_refused_at_construction_with_the_estimate():
 
 
 def test_the_default_budget_is_a_quarter_of_the_memory():
-    import os
-
     memory = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     assert default_table_budget() == memory // 4
     assert CQL(grid_v0.parallel_env(size=2)).max_table_bytes == memory // 4
