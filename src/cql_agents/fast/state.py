@@ -749,7 +749,7 @@ def _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, be
     state = int(ienv[loop.E_STATE])
     infos: dict[str, dict[str, Any]]
     if ienv[loop.E_RESET]:
-        infos = {agent: {} for agent in world.agents}
+        infos = {agent: {"collision": False} for agent in world.agents}  # reset infos
     else:
         infos = {agent: {"collision": world.last_collision} for agent in world.agents}
     if wrapper is None:
