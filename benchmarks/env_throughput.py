@@ -13,23 +13,35 @@ other processes hold the CPU). Measured:
    ratio ours / reference;
 4. the API floor: building the action dict and the five return dicts alone;
 5. `VectorTeamEnv` on the maze with 8,192 copies, joint actions drawn in advance;
-6. the maze's model build and value iteration.
+6. the maze's model build and value iteration;
+7. `ParallelEnv.step` with 4 robots on `WAREHOUSE` (32 nodes: shelves, aisles, starts and goals
+   that cross; `warehouse_v0` with ``num_robots=4`` too when the package has it), stepped from the
+   per-robot motion tables (the joint model, 10^6 states x 256 joint actions, is never built),
+   and the ratio to (1);
+8. in a fresh process: building a 4-robot world on a 100-node map (a 10 x 10 grid) and stepping it
+   `Config.big_steps` times: wall time, and peak resident memory over the process's after its
+   imports.
 
 Targets (issue 2): (1) >= 400,000 steps/s and >= 1.4x (3); (2) >= 350,000 steps/s;
-(5) >= 5,000,000 joint steps/s; (6) < 5 s in total.
+(5) >= 5,000,000 joint steps/s; (6) < 5 s in total. Issue 17: (7) >= 150,000 steps/s and
+>= 0.35x (1); (8) < 1 s and < 200 MB.
 """
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import os
 import random
 import statistics
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from topo_nav_env import grid_v0, maze_v0, solve
+from topo_nav_env import grid_v0, maze_v0, solve, topo_v0
 from topo_nav_env.model import build_team_model
 from topo_nav_env.vector import VectorTeamEnv
 
@@ -40,6 +52,7 @@ class Config:
     repeats: int = 7  # timed repeats; the median is reported
     vector_envs: int = 8_192
     vector_steps: int = 200  # batch steps per repeat
+    big_steps: int = 10_000  # steps of the 4-robot world on the 100-node map (8)
     seed: int = 0
 
 
@@ -50,29 +63,34 @@ results: list[tuple[str, str, str]] = []
 cpu: dict[str, float] = {}  # the same median per second of this process's CPU time
 
 
-def median_rate(run, count: int, name: str) -> float:
-    """Median over repeats of `count` / seconds taken by `run()` (one untimed warm-up first).
+def median_rates(runs: dict[str, tuple]) -> dict[str, float]:
+    """Median over repeats of count / seconds taken by each ``runs[name] = (run, count)``, the
+    runs timed in alternation (every repeat times each once), so that all see the same load;
+    one untimed warm-up of each first.
 
     Wall-clock time is the measurement; CPU time (`time.process_time`) is recorded beside it
-    because on a shared machine the wall clock also counts the time other processes hold the CPU.
+    (in `cpu`) because on a shared machine the wall clock also counts the time other processes
+    hold the CPU.
     """
-    run()
-    rates, cpu_rates = [], []
-    for _ in range(config.repeats):
-        start, start_cpu = time.perf_counter(), time.process_time()
+    for run, _ in runs.values():
         run()
-        rates.append(count / (time.perf_counter() - start))
-        cpu_rates.append(count / max(time.process_time() - start_cpu, 1e-9))
-    cpu[name] = statistics.median(cpu_rates)
-    return statistics.median(rates)
+    rates: dict[str, list[float]] = {name: [] for name in runs}
+    cpu_rates: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(config.repeats):
+        for name, (run, count) in runs.items():
+            start, start_cpu = time.perf_counter(), time.process_time()
+            run()
+            rates[name].append(count / (time.perf_counter() - start))
+            cpu_rates[name].append(count / max(time.process_time() - start_cpu, 1e-9))
+    for name in runs:
+        cpu[name] = statistics.median(cpu_rates[name])
+    return {name: statistics.median(values) for name, values in rates.items()}
 
 
-def draw_actions(num_actions: int, count: int, seed: int) -> list[dict[str, int]]:
+def draw_actions(num_actions: int, count: int, seed: int, robots: int = 2) -> list[dict[str, int]]:
     rng = random.Random(seed)
-    return [
-        {"robot_0": rng.randrange(num_actions), "robot_1": rng.randrange(num_actions)}
-        for _ in range(count)
-    ]
+    agents = [f"robot_{k}" for k in range(robots)]
+    return [{agent: rng.randrange(num_actions) for agent in agents} for _ in range(count)]
 
 
 def step_loop(env, actions):
@@ -89,12 +107,10 @@ def step_loop(env, actions):
 grid = grid_v0.parallel_env(size=3)
 grid.reset(seed=config.seed)
 grid_actions = draw_actions(4, config.steps, config.seed)
-grid_rate = median_rate(step_loop(grid, grid_actions), config.steps, "grid")
 
 maze = maze_v0.parallel_env()
 maze.reset(seed=config.seed)
 maze_actions = draw_actions(3, config.steps, config.seed)
-maze_rate = median_rate(step_loop(maze, maze_actions), config.steps, "maze")
 
 
 # ---------------------------------------------------------------- (3) dict-based reference
@@ -174,7 +190,6 @@ class ReferenceGridEnv:
 
 reference = ReferenceGridEnv()
 reference.reset(seed=config.seed)
-reference_rate = median_rate(step_loop(reference, grid_actions), config.steps, "reference")
 
 
 # ---------------------------------------------------------------- (4) the API floor
@@ -192,9 +207,6 @@ def api_floor():
         )
 
 
-floor_rate = median_rate(api_floor, config.steps, "floor")
-
-
 # ---------------------------------------------------------------- (5) VectorTeamEnv
 model = maze.unwrapped.model
 venv = VectorTeamEnv(model, config.vector_envs, seed=config.seed)
@@ -209,7 +221,9 @@ def vector_run():
         venv.step(a)
 
 
-vector_rate = median_rate(vector_run, config.vector_steps * config.vector_envs, "vector")
+vector_rate = median_rates({"vector": (vector_run, config.vector_steps * config.vector_envs)})[
+    "vector"
+]
 
 
 # ---------------------------------------------------------------- (6) maze model build + Q*
@@ -225,6 +239,68 @@ for _ in range(5):
     solve_times.append(time.perf_counter() - start)
     solve_cpu.append(time.process_time() - start_cpu)
 build_time, solve_time = statistics.median(build_times), statistics.median(solve_times)
+
+
+# ---------------------------------------------------------------- (7) 4 robots, 32 nodes
+WAREHOUSE = """
+d.c.b.a.
+.#.#.#.#
+........
+.#.#.#.#
+A.B.C.D.
+"""
+warehouse = topo_v0.parallel_env(world_map=WAREHOUSE)
+warehouse.reset(seed=config.seed)
+warehouse_actions = draw_actions(4, config.steps, config.seed, robots=4)
+loops = {
+    "grid": (step_loop(grid, grid_actions), config.steps),
+    "maze": (step_loop(maze, maze_actions), config.steps),
+    "reference": (step_loop(reference, grid_actions), config.steps),
+    "floor": (api_floor, config.steps),
+    "warehouse": (step_loop(warehouse, warehouse_actions), config.steps),
+}
+if importlib.util.find_spec("topo_nav_env.warehouse_v0") is not None:
+    from topo_nav_env import warehouse_v0
+
+    world = warehouse_v0.parallel_env(num_robots=4)
+    world.reset(seed=config.seed)
+    num_actions = int(world.action_space("robot_0").n)
+    world_actions = draw_actions(num_actions, config.steps, config.seed, robots=4)
+    loops["warehouse_v0"] = (step_loop(world, world_actions), config.steps)
+rates = median_rates(loops)
+grid_rate, maze_rate, reference_rate = rates["grid"], rates["maze"], rates["reference"]
+floor_rate, warehouse_rate = rates["floor"], rates["warehouse"]
+assert "model" not in vars(warehouse.unwrapped)  # stepped without the joint model
+world_rates = {name: rates[name] for name in rates if name == "warehouse_v0"}
+
+
+# ---------------------------------------------------------------- (8) 100 nodes, fresh process
+BIG_WORLD = f"""
+import json, os, random, time
+def rss(field):
+    with open("/proc/self/status") as status:
+        return int(dict(line.split(":", 1) for line in status)[field].split()[0]) * 1024
+from topo_nav_env import topo_v0
+before = rss("VmRSS")
+start = time.perf_counter()
+grid = "\\n".join(["A.B.C.D...", *["." * 10] * 8, "...d.c.b.a"])
+env = topo_v0.parallel_env(world_map=grid)
+env.reset(seed=0)
+rng = random.Random(0)
+agents = env.possible_agents
+for _ in range({config.big_steps}):
+    env.step({{agent: rng.randrange(4) for agent in agents}})
+    if not env.agents:
+        env.reset()
+elapsed = time.perf_counter() - start
+print(json.dumps({{"seconds": elapsed, "memory": rss("VmHWM") - before,
+                  "nodes": env.unwrapped.world.map.num_nodes, "robots": len(agents)}}))
+"""
+big = json.loads(
+    subprocess.run(
+        [sys.executable, "-c", BIG_WORLD], capture_output=True, text=True, check=True
+    ).stdout
+)
 
 
 # ---------------------------------------------------------------- report
@@ -277,6 +353,39 @@ results = [
         f"{build_time + solve_time:.3f} s",
         f"{statistics.median(build_cpu) + statistics.median(solve_cpu):.3f} s",
         "< 5 s",
+    ),
+    (
+        "ParallelEnv.step, 4 robots, 32 nodes",
+        per_second(warehouse_rate),
+        per_second(cpu["warehouse"]),
+        ">= 150,000 /s",
+    ),
+    (
+        "  4 robots / grid 3x3 (2 robots)",
+        f"{warehouse_rate / grid_rate:.3f}x",
+        f"{cpu['warehouse'] / cpu['grid']:.3f}x",
+        ">= 0.35x",
+    ),
+    *[
+        (
+            f"ParallelEnv.step, {name}(num_robots=4)",
+            per_second(rate),
+            per_second(cpu[name]),
+            f"{rate / grid_rate:.3f}x grid 3x3",
+        )
+        for name, rate in world_rates.items()
+    ],
+    (
+        f"{big['robots']} robots, {big['nodes']} nodes: build + {config.big_steps:,} steps",
+        f"{big['seconds']:.3f} s",
+        "",
+        "< 1 s",
+    ),
+    (
+        "  peak memory over the imports",
+        f"{big['memory'] / 2**20:.1f} MiB",
+        "",
+        "< 200 MB",
     ),
 ]
 print(

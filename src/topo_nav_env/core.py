@@ -1,22 +1,35 @@
 """`TeamNavEnv`: the one PettingZoo `ParallelEnv` every topo_nav world shares.
 
 A world subclass implements one hook, `_build_world()`, returning a `World` (a map, one motion
-model for the robots, start poses and goal nodes); the base validates it, builds (and caches) the
-exact `TabularModel`, and steps from the model's tables. One uniform draw per step from
-``np_random`` picks the joint outcome of the (state, joint action) row, the same rule the batch
-stepper and the compiled learners use, so every stepper gives the same trajectory for one seed.
+model for the robots, start poses and goal nodes); the base validates it and steps from the
+per-robot motion table: each robot's outcome from its own row, then collisions, goals and the
+reward from the joint pose, so a step costs O(N) and the env holds O(N * poses) numbers. The
+exact joint `TabularModel` (``env.model``, for planners, learners and the batch stepper) is built
+on first read, within ``model_budget_bytes``, and shared by the envs of one world.
+
+One uniform draw ``u`` per step from ``np_random`` picks the joint outcome by the rule of the
+model's steppers (the batch stepper, the compiled learners): the first outcome whose cumulative
+probability exceeds ``u``, over the joint row's outcomes in product order (robot 0's outcome
+most significant) with probability-0 outcomes dropped. From the per-robot rows it is found
+hierarchically: robot 0's outcome from ``u``, then ``u`` rescaled within that outcome's interval
+for robot 1, and so on. Rounding can make the two disagree only where ``u`` lies within
+`_Dynamics.margin` (1e-10 for the built-in motions) of the chosen interval's ends; there the joint
+row is computed with the model's own arithmetic (`_Dynamics.joint_outcomes`) and decides. So every stepper
+gives the same trajectory for one seed. Games of at most `MEMO_ROWS` joint rows keep each joint
+row, once computed, as a flat tuple (the same rule; faster for two robots).
 
 An env pickles without its model: the world (map, motion table, starts, goals), the arguments and
-the simulation state, ``np_random`` included; the model comes back from the cache (or is rebuilt)
-on unpickling, and the copy continues the same trajectory.
+the simulation state, ``np_random`` included; the copy continues the same trajectory.
 """
 
 from __future__ import annotations
 
 import weakref
-from bisect import bisect_right
+from bisect import bisect_left, bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
+from itertools import accumulate, combinations
 from typing import Any
 
 import gymnasium
@@ -26,6 +39,7 @@ from pettingzoo import ParallelEnv
 
 from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.model import (
+    CDF_SNAP,
     JointCounts,
     TabularModel,
     build_team_model,
@@ -33,6 +47,7 @@ from topo_nav_env.model import (
     check_budget_bytes,
     check_finite,
     check_gamma,
+    encode_index,
     joint_counts,
 )
 from topo_nav_env.motion import MotionModel
@@ -43,8 +58,7 @@ _INT_TYPES = frozenset(
     {int, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64}
 )
 UNIFORM_BLOCK = 1024  # uniforms drawn from np_random per refill of the step buffer
-# bytes per joint transition of the step tables built from a model (`_StepTables`), measured
-STEP_TABLE_BYTES_PER_TRANSITION = 42
+MEMO_ROWS = 1 << 20  # joint (state, joint action) rows up to which whole joint rows are kept
 # identical worlds share one model while some env holds it; the most recent models stay alive
 # after their envs are gone as long as together they take at most _RECENT_MODEL_BYTES
 _MODEL_CACHE: weakref.WeakValueDictionary[tuple, TabularModel] = weakref.WeakValueDictionary()
@@ -109,8 +123,12 @@ def _cached_model(
     if model is None:
         motions = [world.motion] * len(world.start_poses)
         counts = joint_counts(motions)
-        needed = counts.model_bytes(swap) + counts.num_transitions * STEP_TABLE_BYTES_PER_TRANSITION
-        check_budget(needed, budget_bytes, counts.describe() + " with its step tables")
+        check_budget(
+            counts.model_bytes(swap),
+            budget_bytes,
+            counts.describe(),
+            " (stepping the env does not need it: it is built when env.model is read)",
+        )
         model = build_team_model(
             motions,
             world.start_poses,
@@ -126,20 +144,6 @@ def _cached_model(
         while sum(m.nbytes for m in _RECENT_MODELS) > _RECENT_MODEL_BYTES:
             _RECENT_MODELS.pop(0)
     return model
-
-
-def _reward_codes(model: TabularModel) -> tuple[np.ndarray, list[float]]:
-    """Each transition's (collision, goal) pair as a 2-bit code, and the reward of each code."""
-    goal = model.terminal[model.next_states] & ~model.terminal[:, None, None]
-    codes = model.next_collisions.astype(np.int64) | (goal.astype(np.int64) << 1)
-    rewards = [0.0] * 4
-    for code in range(4):
-        seen = model.next_rewards[(codes == code) & (model.next_probs > 0)]
-        if seen.size and not np.all(seen == seen[0]):
-            raise ValueError("transition rewards must depend on the collision and goal flags only")
-        if seen.size:
-            rewards[code] = float(seen[0])
-    return codes, rewards
 
 
 def pose_coordinates(world_map: TopologicalMap, motion: MotionModel) -> np.ndarray:
@@ -184,89 +188,213 @@ class _Observer:
         self.space = gymnasium.spaces.Box(0.0, 1.0, shape=(size,), dtype=np.float32)
         self.state_space = self.space
 
-    def of_poses(self, poses: np.ndarray) -> np.ndarray:
-        """The observation of per-robot `poses` (read-only; "pose" returns `poses` itself)."""
+    def of_poses(self, poses: Sequence[int]) -> np.ndarray:
+        """The observation of per-robot `poses`, a new read-only array."""
         if self.obs_type == "pose":
-            return poses
-        if self.obs_type == "one_hot":
+            obs = np.array(poses, dtype=np.int64)
+        elif self.obs_type == "one_hot":
             obs = np.zeros(self.space.shape, dtype=np.float32)
             obs[self.offsets + poses] = 1.0
         else:
-            obs = self.coords[poses].ravel()
-        obs.flags.writeable = False
+            obs = self.coords[list(poses)].ravel()
+        obs.setflags(write=False)  # (cheaper than obs.flags.writeable = False)
         return obs
 
 
-class _StepTables:
-    """What `TeamNavEnv.step` reads, built once per model and shared by its environments.
+class _Dynamics:
+    """How the robots of one world move, collide, score and observe: what `TeamNavEnv.step`
+    reads, built once per (world, rewards, collision rule, obs_type) and shared by its envs.
 
-    Row ``key = state * num_joint_actions + joint_action`` becomes, on first visit, one flat tuple:
-    the k cumulative probabilities of its outcomes of positive probability, then k outcome tuples
-    ``(next_state, reward, collision, terminated, observation)``. Dropping probability-0 outcomes
-    (zero-width intervals of [0, 1), in their original order) keeps ``o = #{cdf <= u}`` picking
-    the same outcome for every ``u`` as the padded rows the batch stepper uses. Equal floats and
-    equal outcomes are one shared object each, so the rows stay small and cache-friendly.
+    ``robot_rows[pose][action]`` (a dict per pose: the lookup validates the action) is the
+    robots' row: the cumulative probabilities of its outcomes of positive probability (the last
+    exactly 1) and per outcome ``(next pose, its node, low, width)``, the outcome's interval
+    ``[low, low + width)`` of [0, 1); the last outcome is repeated once so that a rescaled draw
+    rounded up to 1 still finds one (the margin check then hands the step to the joint row).
+    With ``memo`` (games of at most `MEMO_ROWS` joint rows), row ``state * num_joint_actions +
+    joint_action`` becomes, on first visit, one flat tuple: the cumulative probabilities of its
+    outcomes, then per outcome ``(next_state, reward, collision, terminated, observation)``;
+    equal floats and equal outcomes are one shared object each.
     """
 
-    def __init__(self, model: TabularModel, observer: _Observer) -> None:
-        reward_codes, self.code_rewards = _reward_codes(model)
-        num_outcomes = model.num_outcomes
-        probs = model.next_probs.reshape(-1, num_outcomes)
-        order = np.argsort(probs <= 0, axis=1, kind="stable")  # positive outcomes first
-        self.cdf = np.take_along_axis(model.next_cdf.reshape(-1, num_outcomes), order, axis=1)
-        codes = (model.next_states * 4 + reward_codes).reshape(-1, num_outcomes)
-        self.codes = np.take_along_axis(codes, order, axis=1)
-        self.widths = (probs > 0).sum(axis=1).tolist()
-        self.rows: list[tuple | None] = [None] * len(self.widths)
-        self.terminal = model.terminal.tolist()
-        poses = np.asarray(model.decode(np.arange(model.num_states)), dtype=np.int64)
-        poses.flags.writeable = False
-        self.poses = poses
+    def __init__(
+        self, world: World, rewards: tuple[float, float], swap: bool, observer: _Observer
+    ) -> None:
+        n, motion = len(world.start_poses), world.motion
+        self.num_poses, self.num_actions = motion.num_poses, motion.num_actions
+        self.pose_counts = (motion.num_poses,) * n
+        self.strides = [motion.num_poses ** (n - 1 - k) for k in range(n)]
+        self.num_states = motion.num_poses**n
+        self.num_joint_actions = motion.num_actions**n
+        self.pose_node: list[int] = motion.pose_node.tolist()
+        # per pose and action: the probabilities and next poses of the outcomes of positive
+        # probability, in the table's order; and per robot the same with each next pose's share
+        # of the joint state index
+        self._positive = [
+            [
+                ([p for p in probs if p > 0], [t for t, p in zip(nxt, probs, strict=True) if p > 0])
+                for probs, nxt in zip(pose_probs, pose_next, strict=True)
+            ]
+            for pose_probs, pose_next in zip(
+                motion.prob.tolist(), motion.next_pose.tolist(), strict=True
+            )
+        ]
+        self._shares = [
+            [[(probs, [t * stride for t in nxt]) for probs, nxt in rows] for rows in self._positive]
+            for stride in self.strides
+        ]
+        self.goals = list(world.goal_nodes)
+        self.start_state = encode_index(world.start_poses, self.pose_counts)
+        self.pairs = list(combinations(range(n), 2)) if swap else None
+        goal_reward, collision_reward = rewards
+        # the model's arithmetic: goal reward (or 0.0) plus collision reward (or 0.0)
+        self.code_rewards = [
+            (goal_reward if code & 2 else 0.0) + (collision_reward if code & 1 else 0.0)
+            for code in range(4)
+        ]
         self.observer = observer
-        self.obs: list[np.ndarray | None] = [None] * model.num_states
+        # where rounding may separate the hierarchical pick from the joint row's: the robots'
+        # rows sum to 1 only within their error, and the joint running sum rounds per addition
+        row_error = float(np.abs(motion.prob.sum(axis=-1) - 1.0).max())
+        joint_width = motion.next_pose.shape[2] ** n
+        self.margin = 1e-10 + 2 * n * row_error + 4 * joint_width * float(np.finfo(float).eps)
+        small = self.num_states * self.num_joint_actions <= MEMO_ROWS
+        self.memo: list[tuple | None] | None = (
+            [None] * (self.num_states * self.num_joint_actions) if small else None
+        )
+        self._observations: list[np.ndarray | None] | None = (
+            [None] * self.num_states if small else None
+        )
         self._floats: dict[float, float] = {}
-        self._outcomes: dict[int, tuple] = {}
+        self._outcomes: dict[int, tuple] = {}  # by 2 * next state + swapped
+
+    @cached_property
+    def robot_rows(self) -> list[dict[int, tuple[tuple[float, ...], tuple]]]:
+        rows = []
+        for per_action in self._positive:
+            row = {}
+            for action, (probs, targets) in enumerate(per_action):
+                cdf = list(accumulate(probs))
+                cdf[-1] = 1.0
+                lows = [0.0, *cdf[:-1]]
+                outcomes = [
+                    (t, self.pose_node[t], low, high - low)
+                    for t, low, high in zip(targets, lows, cdf, strict=True)
+                ]
+                row[action] = (tuple(cdf), tuple(outcomes + outcomes[-1:]))
+            rows.append(row)
+        return rows
+
+    def decode(self, state: int) -> list[int]:
+        """Per-robot poses of joint state `state` (not checked: see `decode_index`)."""
+        poses = []
+        for _ in self.pose_counts:
+            state, pose = divmod(state, self.num_poses)
+            poses.append(pose)
+        return poses[::-1]
 
     def observation(self, state: int) -> np.ndarray:
-        obs = self.obs[state]
+        """The observation of joint state `state` (kept per state with ``memo``)."""
+        cache = self._observations
+        if cache is None:
+            return self.observer.of_poses(self.decode(state))
+        obs = cache[state]
         if obs is None:
-            obs = self.obs[state] = self.observer.of_poses(self.poses[state])
+            obs = cache[state] = self.observer.of_poses(self.decode(state))
         return obs
 
-    def outcome(self, code: int) -> tuple:
-        out = self._outcomes.get(code)
-        if out is None:
-            state = code >> 2
-            reward, collision = self.code_rewards[code & 3], code & 1 == 1
-            out = (state, reward, collision, self.terminal[state], self.observation(state))
-            self._outcomes[code] = out
-        return out
-
-    def row(self, key: int) -> tuple:
-        width = self.widths[key]
-        cdf = self.cdf[key, :width].tolist()
-        cdf[-1] = 1.0
-        floats = self._floats
-        row = tuple(
-            [floats.setdefault(x, x) for x in cdf]
-            + [self.outcome(code) for code in self.codes[key, :width].tolist()]
+    def swapped(self, here: list[int], nodes: list[int]) -> bool:
+        """Whether two robots crossed one edge in opposite directions, from `here` to `nodes`."""
+        assert self.pairs is not None  # swap collisions count
+        return any(
+            here[i] == nodes[j] and here[j] == nodes[i] and here[i] != nodes[i]
+            for i, j in self.pairs
         )
-        self.rows[key] = row
+
+    def nodes_of(self, state: int) -> list[int]:
+        return [self.pose_node[p] for p in self.decode(state)]
+
+    def is_terminal(self, state: int) -> bool:
+        return self.nodes_of(state) == self.goals
+
+    def terminal_outcome(self, state: int) -> tuple:
+        """A terminal state is absorbing: it stays, reward 0, no collision, terminated."""
+        return (state, 0.0, False, True, self.observation(state))
+
+    def outcome(self, here: list[int], state: int, poses: list[int], nodes: list[int]) -> tuple:
+        """``(next_state, reward, collision, terminated, observation)`` of the robots moving from
+        the nodes `here` to joint state `state`: `poses` at `nodes`."""
+        collision = len(set(nodes)) < len(nodes)
+        if self.pairs is not None and not collision:
+            collision = self.swapped(here, nodes)
+        goal = nodes == self.goals
+        reward = self.code_rewards[collision + 2 * goal]
+        cache = self._observations
+        obs = self.observer.of_poses(poses) if cache is None else self.observation(state)
+        return (state, reward, collision, goal, obs)
+
+    def joint_outcomes(
+        self, poses: Sequence[int], actions: Sequence[int]
+    ) -> tuple[list[float], list[int]]:
+        """The joint row of (`poses`, `actions`) computed as `build_team_model` and `next_cdf`
+        compute every row, to the same floats: probabilities multiplied robot by robot (robot 0
+        first, outcomes in product order), summed in that order, sums >= `CDF_SNAP` set to 1
+        (outcomes of probability 0 add nothing and are left out). Returns the cumulative
+        probabilities (the last exactly 1) and the next joint states."""
+        robots = zip(poses, actions, self._shares, strict=True)
+        pose, action, shares = next(robots)
+        probs, states = shares[pose][action]  # robot 0's (1.0 * p is p)
+        for pose, action, shares in robots:
+            row_probs, row_states = shares[pose][action]
+            probs = [p * q for p in probs for q in row_probs]
+            states = [s + t for s in states for t in row_states]
+        if 0.0 in probs:  # a product underflowed: drop it like any outcome of probability 0
+            states = [s for s, p in zip(states, probs, strict=True) if p > 0]
+            probs = [p for p in probs if p > 0]
+        cdf = list(accumulate(probs))  # the running sum, addition by addition
+        snapped = bisect_left(cdf, CDF_SNAP)
+        if snapped < len(cdf) - 1:
+            cdf[snapped:] = [1.0] * (len(cdf) - snapped)
+        cdf[-1] = 1.0
+        return cdf, states
+
+    def exact_poses(self, poses: Sequence[int], actions: Sequence[int], u: float) -> list[int]:
+        """The next poses the joint row picks for the draw `u`."""
+        cdf, states = self.joint_outcomes(poses, actions)
+        return self.decode(states[bisect_right(cdf, u)])
+
+    def memo_row(self, key: int) -> tuple:
+        """Joint row `key` as a flat tuple (see the class docstring), kept in ``memo``."""
+        assert self.memo is not None  # memo rows exist for small games only
+        state, joint_action = divmod(key, self.num_joint_actions)
+        poses = self.decode(state)
+        here = [self.pose_node[p] for p in poses]
+        if here == self.goals:
+            row: tuple = (1.0, self.terminal_outcome(state))
+        else:
+            actions = []
+            for _ in poses:
+                joint_action, action = divmod(joint_action, self.num_actions)
+                actions.append(action)
+            cdf, states = self.joint_outcomes(poses, actions[::-1])
+            # an outcome is its next state and, with swap collisions, whether they swapped
+            if self.pairs is None:
+                keys = [2 * s for s in states]
+            else:
+                keys = [2 * s + self.swapped(here, self.nodes_of(s)) for s in states]
+            outcomes = list(map(self._outcomes.get, keys))
+            while None in outcomes:  # outcomes first met: made once, shared by every row
+                i = outcomes.index(None)
+                target = self.decode(states[i])
+                nodes = [self.pose_node[p] for p in target]
+                out = self.outcome(here, states[i], target, nodes)
+                outcomes[i] = self._outcomes[keys[i]] = out
+            floats = self._floats.setdefault
+            row = (*map(floats, cdf, cdf), *outcomes)
+        self.memo[key] = row
         return row
 
 
-_STEP_TABLES: weakref.WeakKeyDictionary[TabularModel, dict[str, _StepTables]] = (
-    weakref.WeakKeyDictionary()
-)
-
-
-def _step_tables(model: TabularModel, observer: _Observer) -> _StepTables:
-    """The step tables of `model` observed as ``observer.obs_type``, shared by its envs."""
-    per_type = _STEP_TABLES.setdefault(model, {})
-    tables = per_type.get(observer.obs_type)
-    if tables is None:
-        tables = per_type[observer.obs_type] = _StepTables(model, observer)
-    return tables
+_DYNAMICS: weakref.WeakValueDictionary[tuple, _Dynamics] = weakref.WeakValueDictionary()
 
 
 def check_positive_int(name: str, value: Any) -> int:
@@ -293,8 +421,9 @@ class TeamNavEnv(ParallelEnv):
       "coords" each robot's normalised (row, column, heading) (float32 ``Box(0, 1)``, 3 values a
       robot whatever the map's size; see `pose_coordinates`);
     - ``model_budget_bytes`` (None: half the available memory): the most memory the exact model
-      may take; a larger one raises `topo_nav_env.model.ModelTooLargeError` with its estimate
-      (`joint_counts()` gives the sizes without building it).
+      may take when ``env.model`` is first read; a larger one raises
+      `topo_nav_env.model.ModelTooLargeError` with its estimate (`joint_counts()` gives the
+      sizes without building it). Stepping never needs the model.
 
     The rewards must be finite and gamma in (0, 1]: anything else is a ValueError naming it.
     """
@@ -351,36 +480,49 @@ class TeamNavEnv(ParallelEnv):
             self.world.motion.num_actions
         )
         num_actions = int(self._action_space.n)
+        # per agent: action -> its share of the joint action index (the memo stepper's key; the
+        # dict lookup validates the action in the hot path)
         self._action_tables = [
             (agent, {a: a * num_actions ** (n - 1 - k) for a in range(num_actions)})
             for k, agent in enumerate(self.possible_agents)
         ]
         self._num_joint_actions = num_actions**n
-        self._attach_tables()
+        self._attach_dynamics()
         self.np_random, self._np_random_seed = seeding.np_random(None)
         self._uniforms: list[float] = []
         self._next_uniform = 0
-        self._state = self.model.start_state
+        self._set_state(self._dynamics.start_state)
         self._cycles = 0
         self.last_collision = False
 
-    _REBUILT = ("model", "_tables", "_rows", "_terminal")  # what pickling leaves out
+    _REBUILT = ("model", "_dynamics", "_memo", "_robot_rows")  # what pickling leaves out
 
-    def _attach_tables(self) -> None:
-        """The exact model and its step tables: from the cache, else built."""
-        self.model = _cached_model(
+    def _attach_dynamics(self) -> None:
+        """The stepping tables of this world: shared with its other envs, else built."""
+        key = (self.world.key, self._rewards, self._swap, self.obs_type)
+        dynamics = _DYNAMICS.get(key)
+        if dynamics is None:
+            dynamics = _DYNAMICS[key] = _Dynamics(
+                self.world, self._rewards, self._swap, self._observer
+            )
+        self._dynamics = dynamics
+        self._memo = dynamics.memo
+        self._robot_rows = dynamics.robot_rows if dynamics.memo is None else None
+
+    @cached_property
+    def model(self) -> TabularModel:
+        """The exact joint model, built on first read within ``model_budget_bytes`` (else
+        `topo_nav_env.model.ModelTooLargeError`) and shared with identical worlds' envs."""
+        return _cached_model(
             self.world, self._rewards, self._swap, self._gamma, self.model_budget_bytes
         )
-        tables = _step_tables(self.model, self._observer)
-        self._tables = tables
-        self._rows, self._terminal = tables.rows, tables.terminal
 
     def __getstate__(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if k not in self._REBUILT}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        self._attach_tables()
+        self._attach_dynamics()
 
     def _build_world(self) -> World:
         """The hook each world implements: its map, motion, starts and goals."""
@@ -414,8 +556,12 @@ class TeamNavEnv(ParallelEnv):
         self._next_uniform = i + 1
         return self._uniforms[i]
 
-    def _observation(self, state: int) -> np.ndarray:
-        return self._tables.observation(state)
+    def _set_state(self, state: int) -> None:
+        """Put the robots in joint state `state` (the factored stepper also keeps its poses)."""
+        self._state = state
+        if self._memo is None:
+            self._poses = self._dynamics.decode(state)
+            self._nodes = [self._dynamics.pose_node[p] for p in self._poses]
 
     def reset(
         self, seed: int | None = None, options: dict | None = None
@@ -424,26 +570,32 @@ class TeamNavEnv(ParallelEnv):
             self.np_random, self._np_random_seed = seeding.np_random(seed)
             self._uniforms, self._next_uniform = [], 0
         self._uniform()  # the draw of the start state, the only one of the worlds' start law
-        state = self.model.start_state
+        state = self._dynamics.start_state
         if options and "state" in options:
             state = self._state_option(options["state"])
-        self._state, self._cycles = state, 0
+        self._set_state(state)
+        self._cycles = 0
         self.last_collision = False
         self.agents = self.possible_agents[:]
-        obs = self._observation(state)
+        obs = self._dynamics.observation(state)
         return dict.fromkeys(self.agents, obs), {
             agent: {"collision": False} for agent in self.agents
         }
 
     def _state_option(self, value) -> int:
         """``options["state"]``: a joint state index or a sequence of per-robot poses."""
+        num_states = self._dynamics.num_states
         if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str):
-            state = int(self.model.encode(np.asarray(value)))
-        elif type(value) in _INT_TYPES and 0 <= value < self.model.num_states:
+            state = encode_index(np.asarray(value), self._dynamics.pose_counts)
+            if not isinstance(state, int):
+                raise ValueError(
+                    f"options['state'] {value!r} is not a joint state or pose sequence"
+                )
+        elif type(value) in _INT_TYPES and 0 <= value < num_states:
             state = int(value)
         else:
             raise ValueError(f"options['state'] {value!r} is not a joint state or pose sequence")
-        if self._terminal[state]:
+        if self._dynamics.is_terminal(state):
             raise ValueError(f"options['state'] {value!r} is terminal")
         return state
 
@@ -468,27 +620,61 @@ class TeamNavEnv(ParallelEnv):
         agents = self.agents
         if not agents:
             raise ValueError("step() called after every agent is done; call reset() first")
-        # validate and index the joint action in one pass (this is the hot path)
-        key = self._state * self._num_joint_actions
-        try:
-            for agent, table in self._action_tables:
-                a = actions[agent]
-                key += table[a]
-                if type(a) not in _INT_TYPES:
-                    raise KeyError(agent)
-        except (KeyError, TypeError):
-            self._raise_for_actions(actions)
-        if len(actions) != len(self._action_tables):
-            self._raise_for_actions(actions)
-        row = self._rows[key] or self._tables.row(key)
+        # validate the actions and draw the outcome in one pass (this is the hot path)
         i = self._next_uniform
-        if i == len(self._uniforms):
+        if i == len(self._uniforms):  # (a refused step leaves the same next draw)
             self._uniforms, i = self.np_random.random(UNIFORM_BLOCK).tolist(), 0
+            self._next_uniform = 0
+        u = self._uniforms[i]
+        memo = self._memo
+        if memo is not None:  # small games: the joint row, kept once computed
+            key = self._state * self._num_joint_actions
+            try:
+                for agent, table in self._action_tables:
+                    a = actions[agent]
+                    key += table[a]
+                    if type(a) not in _INT_TYPES:
+                        raise KeyError(agent)
+            except (KeyError, TypeError):
+                self._raise_for_actions(actions)
+            if len(actions) != len(self._action_tables):
+                self._raise_for_actions(actions)
+            row = memo[key] or self._dynamics.memo_row(key)
+            width = len(row) >> 1
+            outcome = row[width + bisect_right(row, u, 0, width)]
+        else:  # each robot's outcome from its own row (see the module docstring)
+            rows, dynamics = self._robot_rows, self._dynamics
+            assert rows is not None  # the factored stepper's tables
+            v, scale, state, size, poses, nodes = u, 1.0, 0, dynamics.num_poses, [], []
+            try:
+                for agent, pose in zip(self.possible_agents, self._poses, strict=True):
+                    a = actions[agent]
+                    cdf, outcomes = rows[pose][a]
+                    if type(a) not in _INT_TYPES:
+                        raise KeyError(agent)
+                    target, node, low, width = outcomes[bisect_right(cdf, v)]
+                    v = (v - low) / width
+                    scale *= width
+                    state = state * size + target
+                    poses.append(target)
+                    nodes.append(node)
+            except (KeyError, TypeError):
+                self._raise_for_actions(actions)
+            if len(actions) != len(poses):
+                self._raise_for_actions(actions)
+            here, margin = self._nodes, dynamics.margin
+            if here == dynamics.goals:  # terminal: only set_sim_state leaves agents there
+                outcome = dynamics.terminal_outcome(self._state)
+            else:
+                if scale * (v if v < 0.5 else 1.0 - v) < margin or u >= 1.0 - margin:
+                    acts = [int(actions[agent]) for agent in self.possible_agents]
+                    poses = dynamics.exact_poses(self._poses, acts, u)
+                    nodes = [dynamics.pose_node[p] for p in poses]
+                    state = encode_index(poses, dynamics.pose_counts)
+                self._poses, self._nodes = poses, nodes
+                outcome = dynamics.outcome(here, state, poses, nodes)
         self._next_uniform = i + 1
-        width = len(row) >> 1
-        state, reward, collision, terminated, obs = row[
-            width + bisect_right(row, self._uniforms[i], 0, width)
-        ]
+        state, reward, collision, terminated, obs = outcome
         self._state = state
         self.last_collision = collision
         self._cycles += 1
@@ -508,16 +694,17 @@ class TeamNavEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ state and rendering
     def state(self) -> np.ndarray:
-        return self._observation(self._state).copy()
+        return self._dynamics.observation(self._state).copy()
 
     @property
     def joint_state(self) -> int:
-        """The current joint state index in the model."""
+        """The current joint state index (of the model's states: poses raveled with robot 0
+        most significant); a Python int, which for many robots may exceed int64."""
         return self._state
 
     def observation_of(self, state: int) -> np.ndarray:
         """What every robot observes in joint state `state` (read-only)."""
-        return self._observation(state)
+        return self._dynamics.observation(state)
 
     def get_sim_state(self) -> dict[str, Any]:
         """What the simulation carries from one step to the next, as plain values: ``uniforms``
@@ -535,18 +722,19 @@ class TeamNavEnv(ParallelEnv):
     def set_sim_state(self, state: dict[str, Any]) -> None:
         """Continue from `state` (a `get_sim_state` value)."""
         joint = int(state["state"])
-        if not 0 <= joint < self.model.num_states:
-            raise ValueError(f"state {joint} is outside 0..{self.model.num_states - 1}")
+        if not 0 <= joint < self._dynamics.num_states:
+            raise ValueError(f"state {joint} is outside 0..{self._dynamics.num_states - 1}")
         unknown = [a for a in state["agents"] if a not in self.possible_agents]
         if unknown:
             raise ValueError(f"unknown agents {unknown}; agents are {self.possible_agents}")
         self._uniforms, self._next_uniform = [float(u) for u in state["uniforms"]], 0
-        self._state, self._cycles = joint, int(state["cycles"])
+        self._set_state(joint)
+        self._cycles = int(state["cycles"])
         self.last_collision = bool(state["last_collision"])
         self.agents = list(state["agents"])
 
     def _frame_args(self) -> tuple:
-        poses = self.model.decode(self._state)
+        poses = self._dynamics.decode(self._state)
         motion = self.world.motion
         nodes = [int(motion.pose_node[p]) for p in poses]
         headings = [p % 4 for p in poses] if motion.poses_per_node == 4 else None

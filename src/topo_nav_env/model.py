@@ -231,19 +231,19 @@ class TabularModel:
 
     def encode(self, poses) -> int | np.ndarray:
         """Joint state index of per-robot poses (last axis = robots)."""
-        return _ravel(poses, self.pose_counts, "pose")
+        return encode_index(poses, self.pose_counts, "pose")
 
     def decode(self, index) -> tuple[int, ...] | np.ndarray:
         """Per-robot poses of a joint state index (an array of indices gives rows of poses)."""
-        return _unravel(index, self.pose_counts, self.num_states, "joint state")
+        return decode_index(index, self.pose_counts, "joint state")
 
     def encode_actions(self, actions) -> int | np.ndarray:
         """Joint action index of per-robot actions (last axis = robots)."""
-        return _ravel(actions, self.action_counts, "action")
+        return encode_index(actions, self.action_counts, "action")
 
     def decode_actions(self, index) -> tuple[int, ...] | np.ndarray:
         """Per-robot actions of a joint action index."""
-        return _unravel(index, self.action_counts, self.num_joint_actions, "joint action")
+        return decode_index(index, self.action_counts, "joint action")
 
     # ------------------------------------------------------------------ derived arrays
     @cached_property
@@ -253,9 +253,7 @@ class TabularModel:
 
     @cached_property
     def next_cdf(self) -> np.ndarray:
-        cdf = np.cumsum(self.next_probs, axis=-1)
-        cdf[cdf >= 1.0 - 1e-12] = 1.0
-        return cdf
+        return snapped_cdf(self.next_probs)
 
     @cached_property
     def start_state(self) -> int:
@@ -296,7 +294,9 @@ class TabularModel:
         return np.einsum_path(*self._einsum_operands(dummy), optimize="greedy")[0]
 
 
-def _ravel(values, counts: tuple[int, ...], what: str):
+def encode_index(values, counts: Sequence[int], what: str = "pose"):
+    """The index of per-robot `values` (last axis = robots, robot 0 most significant) among
+    ``prod(counts)``; one row of values gives a Python int (exact beyond int64)."""
     arr = np.asarray(values)
     if arr.shape[-1:] != (len(counts),):
         raise ValueError(f"expected one {what} per robot ({len(counts)}), got shape {arr.shape}")
@@ -308,18 +308,43 @@ def _ravel(values, counts: tuple[int, ...], what: str):
         raise ValueError(
             f"{what} {arr[..., robot].ravel()[0]} of robot {robot} is outside 0..{counts[robot] - 1}"
         )
-    index = np.ravel_multi_index(tuple(np.moveaxis(arr, -1, 0)), counts)
-    return int(index) if arr.ndim == 1 else index
+    if arr.ndim == 1:
+        index = 0
+        for value, count in zip(arr.tolist(), counts, strict=True):
+            index = index * count + value
+        return index
+    return np.ravel_multi_index(tuple(np.moveaxis(arr, -1, 0)), tuple(counts))
 
 
-def _unravel(index, counts: tuple[int, ...], total: int, what: str):
+def decode_index(index, counts: Sequence[int], what: str = "joint state"):
+    """Per-robot values of an index among ``prod(counts)`` (`encode_index` inverted): a tuple of
+    ints for one index (a Python int of any size), rows of values for an array of indices."""
+    total = math.prod(counts)
     arr = np.asarray(index)
-    if not np.issubdtype(arr.dtype, np.integer):
+    integral = isinstance(index, numbers.Integral) and not isinstance(index, bool | np.bool_)
+    if not integral and not np.issubdtype(arr.dtype, np.integer):
         raise TypeError(f"{what} index must be an integer, got {index!r}")
+    if integral or arr.ndim == 0:  # one index: Python ints, exact beyond int64
+        if not 0 <= index < total:
+            raise ValueError(f"{what} index {index!r} is outside 0..{total - 1}")
+        rest, values = int(index), []
+        for count in reversed(counts):
+            rest, value = divmod(rest, count)
+            values.append(value)
+        return tuple(reversed(values))
     if ((arr < 0) | (arr >= total)).any():
         raise ValueError(f"{what} index {index!r} is outside 0..{total - 1}")
-    out = np.stack(np.unravel_index(arr, counts), axis=-1)
-    return tuple(int(x) for x in out) if arr.ndim == 0 else out
+    return np.stack(np.unravel_index(arr, tuple(counts)), axis=-1)
+
+
+CDF_SNAP = 1.0 - 1e-12  # running sums from here up are exactly 1 in `next_cdf`
+
+
+def snapped_cdf(probs: np.ndarray) -> np.ndarray:
+    """Running sums of `probs` along the last axis, those >= `CDF_SNAP` set to exactly 1."""
+    cdf = np.cumsum(probs, axis=-1)
+    cdf[cdf >= CDF_SNAP] = 1.0
+    return cdf
 
 
 def build_team_model(

@@ -97,14 +97,14 @@ def test_too_large_models_are_refused_before_any_allocation(case):
     tracemalloc.start()
     try:
         with pytest.raises(ModelTooLargeError) as info:
-            _ = TOO_LARGE[case](model_budget_bytes=8 * GIB).unwrapped.model
+            _ = TOO_LARGE[case](model_budget_bytes=2 * GIB).unwrapped.model
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
     assert time.perf_counter() - start < 5
     assert peak < 50 * 2**20
     message = str(info.value)
-    assert "joint states" in message and "8.0 GiB (model_budget_bytes)" in message
+    assert "joint states" in message and "2.0 GiB (model_budget_bytes)" in message
     assert "fewer robots or a smaller map" in message
 
 
@@ -117,16 +117,15 @@ def test_the_default_budget_is_a_fraction_of_the_available_memory():
     assert available_memory() > 0
 
 
-def test_a_budget_just_above_the_estimate_builds_and_just_below_refuses():
-    env = grid_v0.parallel_env(size=3)
-    needed = env.unwrapped.joint_counts().model_bytes()
-    needed += env.unwrapped.joint_counts().num_transitions * core.STEP_TABLE_BYTES_PER_TRANSITION
-    core._MODEL_CACHE.clear()  # no cached model to fall back on
-    core._RECENT_MODELS.clear()
-    del env
-    gc.collect()
-    with pytest.raises(ModelTooLargeError, match="needs about"):
-        _ = grid_v0.parallel_env(size=3, model_budget_bytes=needed - 1).unwrapped.model
+def test_a_budget_just_above_the_estimate_builds_and_just_below_refuses(monkeypatch):
+    monkeypatch.setattr(core, "_MODEL_CACHE", weakref.WeakValueDictionary())  # nothing cached
+    monkeypatch.setattr(core, "_RECENT_MODELS", [])
+    needed = grid_v0.parallel_env(size=3).unwrapped.joint_counts().model_bytes()
+    env = grid_v0.parallel_env(size=3, model_budget_bytes=needed - 1)
+    env.reset(seed=0)
+    env.step({"robot_0": 0, "robot_1": 1})  # stepping needs no model
+    with pytest.raises(ModelTooLargeError, match="stepping the env does not need it"):
+        _ = env.unwrapped.model
     assert grid_v0.parallel_env(size=3, model_budget_bytes=needed).unwrapped.model.num_states == 81
 
 
