@@ -625,7 +625,6 @@ class TeamNavEnv(ParallelEnv):
         if i == len(self._uniforms):  # (a refused step leaves the same next draw)
             self._uniforms, i = self.np_random.random(UNIFORM_BLOCK).tolist(), 0
             self._next_uniform = 0
-        u = self._uniforms[i]
         memo = self._memo
         if memo is not None:  # small games: the joint row, kept once computed
             key = self._state * self._num_joint_actions
@@ -641,11 +640,14 @@ class TeamNavEnv(ParallelEnv):
                 self._raise_for_actions(actions)
             row = memo[key] or self._dynamics.memo_row(key)
             width = len(row) >> 1
-            outcome = row[width + bisect_right(row, u, 0, width)]
+            state, reward, collision, terminated, obs = row[
+                width + bisect_right(row, self._uniforms[i], 0, width)
+            ]
         else:  # each robot's outcome from its own row (see the module docstring)
             rows, dynamics = self._robot_rows, self._dynamics
             assert rows is not None  # the factored stepper's tables
-            v, scale, state, size, poses, nodes = u, 1.0, 0, dynamics.num_poses, [], []
+            u = v = self._uniforms[i]
+            scale, state, size, poses, nodes = 1.0, 0, dynamics.num_poses, [], []
             try:
                 for agent, pose in zip(self.possible_agents, self._poses, strict=True):
                     a = actions[agent]
@@ -673,8 +675,8 @@ class TeamNavEnv(ParallelEnv):
                     state = encode_index(poses, dynamics.pose_counts)
                 self._poses, self._nodes = poses, nodes
                 outcome = dynamics.outcome(here, state, poses, nodes)
+            state, reward, collision, terminated, obs = outcome
         self._next_uniform = i + 1
-        state, reward, collision, terminated, obs = outcome
         self._state = state
         self.last_collision = collision
         self._cycles += 1
