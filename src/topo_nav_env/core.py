@@ -13,10 +13,14 @@ probability exceeds ``u``, over the joint row's outcomes in product order (robot
 most significant) with probability-0 outcomes dropped. From the per-robot rows it is found
 hierarchically: robot 0's outcome from ``u``, then ``u`` rescaled within that outcome's interval
 for robot 1, and so on. Rounding can make the two disagree only where ``u`` lies within
-`_Dynamics.margin` (1e-10 for the built-in motions) of the chosen interval's ends; there the joint
-row is computed with the model's own arithmetic (`_Dynamics.joint_outcomes`) and decides. So every stepper
-gives the same trajectory for one seed. Games of at most `MEMO_ROWS` joint rows keep each joint
-row, once computed, as a flat tuple (the same rule; faster for two robots).
+`_Dynamics.margin` (1e-10 for the built-in motions) of the chosen interval's ends; there the
+joint row, computed with the model's own arithmetic (`_Dynamics.joint_outcomes`), decides. So
+every stepper gives the same trajectory for one seed. Games of at most `MEMO_ROWS` joint rows
+keep each joint row, once computed, as a flat tuple (the same rule; faster for two robots).
+
+The joint state index (``joint_state``, ``get_sim_state()["state"]``) ravels the poses with
+robot 0 most significant, as the model does; it is a Python int, which for many robots on big
+maps exceeds int64 (the compiled learners need fewer than 2**31 joint states anyway).
 
 An env pickles without its model: the world (map, motion table, starts, goals), the arguments and
 the simulation state, ``np_random`` included; the copy continues the same trajectory.
