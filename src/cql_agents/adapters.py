@@ -60,6 +60,15 @@ _ABSENT = object()  # marks an agent without an observation
 PARALLEL_API = ("possible_agents", "reset", "step", "observation_space", "action_space")
 
 
+def exact_model(base: Any) -> Any:
+    """The exact model of a topo_nav world (``model_within_budget()``; `model` for worlds that
+    predate it), None for other envs and for worlds whose model is over its budget."""
+    if not hasattr(base, "joint_state"):
+        return None
+    within = getattr(base, "model_within_budget", None)
+    return within() if within is not None else getattr(base, "model", None)
+
+
 def as_parallel(env: Any) -> Any:
     """`env` itself if parallel (a `ParallelEnv`, or any object with its interface: the
     attributes of `PARALLEL_API`, methods callable); an AEC env converted when it is
@@ -283,8 +292,9 @@ class EnvAdapter:
         self.state_key_source = "state_fn" if state_fn is not None else state_key
         # the innermost env (an env with the ParallelEnv interface need not have `unwrapped`)
         self.base = base = getattr(self.env, "unwrapped", self.env)
-        # the exact model of the world underneath (wrapped or not): ground truth for metrics
-        self.model = getattr(base, "model", None) if hasattr(base, "joint_state") else None
+        # the exact model of the world underneath (wrapped or not): ground truth for metrics,
+        # None when the world has none or it is over its memory budget (the world steps without)
+        self.model = exact_model(base)
         if state_fn is None and state_key == "state" and not self._implements_state():
             raise ValueError(
                 f"state_key='state' needs env.state(), which {type(base).__name__} does not "

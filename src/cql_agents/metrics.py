@@ -160,8 +160,8 @@ def evaluate(
     the belief wrapper the sensor's draws too), and their returns can be compared episode by
     episode. With ``reseed=False`` the first episode starts with ``env.reset(seed=seed)`` and the
     others continue the streams (``env.reset()``), as `cql_agents.fast.evaluate_compiled` does."""
-    model = getattr(getattr(env, "unwrapped", env), "model", None)
-    gamma = gamma if gamma is not None else (model.gamma if model is not None else 0.95)
+    if gamma is None:
+        gamma = float(getattr(getattr(env, "unwrapped", env), "gamma", 0.95))
     returns, lengths, successes, collided = [], [], [], []
     for episode in range(episodes):
         if reseed or episode == 0:

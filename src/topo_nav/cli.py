@@ -273,13 +273,12 @@ def cmd_envs(args: argparse.Namespace) -> None:
             rows.append((name, "-", "-", "-", "-", entry.description))
             continue
         try:
-            counts = registry.joint_counts(name, options, robots=args.robots)
+            counts, memory = registry.joint_counts(name, options, robots=args.robots)
         except ValueError as error:
             if name == "topo":  # the map file is the user's: its errors are theirs
                 raise
             rows.append((name, "-", "-", "-", "-", _one_line(error)))
             continue
-        memory = counts.model_bytes()
         over |= memory > budget
         rows.append(
             (

@@ -44,7 +44,7 @@ def play(env: Any, policy: Any, seed: int = 0, max_steps: int = 200) -> Episode:
     base = env.unwrapped
     observations, _ = env.reset(seed=seed)
     frames, total, steps, collisions = [base.render()], 0.0, 0, 0
-    gamma = base.model.gamma
+    gamma = base.gamma
     while env.agents and steps < max_steps:
         observations, rewards, _, _, infos = env.step(policy.predict(observations))
         total += gamma**steps * next(iter(rewards.values()))

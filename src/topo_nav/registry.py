@@ -273,10 +273,12 @@ def make_env_fn(
 
 def joint_counts(
     name: str, env_options: dict | None = None, *, robots: int | None = None
-) -> JointCounts:
-    """The joint game's sizes of world `name` (`TeamNavEnv.joint_counts`: states, joint actions,
-    estimated model memory), read from a fresh copy without asking for its exact model."""
-    return make_env_fn(name, env_options, robots=robots)().unwrapped.joint_counts()
+) -> tuple[JointCounts, int]:
+    """The joint game's sizes of world `name` (`TeamNavEnv.joint_counts`: states, joint actions)
+    and the estimated memory of its exact model, read from a fresh copy without building it."""
+    base = make_env_fn(name, env_options, robots=robots)().unwrapped
+    counts = base.joint_counts()
+    return counts, counts.model_bytes(base.swap_collision)
 
 
 def base_model(env: Any):

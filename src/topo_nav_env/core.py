@@ -45,6 +45,7 @@ from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.model import (
     CDF_SNAP,
     JointCounts,
+    ModelTooLargeError,
     TabularModel,
     build_team_model,
     check_budget,
@@ -465,7 +466,7 @@ class TeamNavEnv(ParallelEnv):
             check_finite("goal_reward", goal_reward),
             check_finite("collision_reward", collision_reward),
         )
-        self._swap, self._gamma = bool(swap_collision), check_gamma(gamma)
+        self.swap_collision, self.gamma = bool(swap_collision), check_gamma(gamma)
         if model_budget_bytes is not None:
             check_budget_bytes(model_budget_bytes)
         self.model_budget_bytes = model_budget_bytes
@@ -503,11 +504,11 @@ class TeamNavEnv(ParallelEnv):
 
     def _attach_dynamics(self) -> None:
         """The stepping tables of this world: shared with its other envs, else built."""
-        key = (self.world.key, self._rewards, self._swap, self.obs_type)
+        key = (self.world.key, self._rewards, self.swap_collision, self.obs_type)
         dynamics = _DYNAMICS.get(key)
         if dynamics is None:
             dynamics = _DYNAMICS[key] = _Dynamics(
-                self.world, self._rewards, self._swap, self._observer
+                self.world, self._rewards, self.swap_collision, self._observer
             )
         self._dynamics = dynamics
         self._memo = dynamics.memo
@@ -518,8 +519,16 @@ class TeamNavEnv(ParallelEnv):
         """The exact joint model, built on first read within ``model_budget_bytes`` (else
         `topo_nav_env.model.ModelTooLargeError`) and shared with identical worlds' envs."""
         return _cached_model(
-            self.world, self._rewards, self._swap, self._gamma, self.model_budget_bytes
+            self.world, self._rewards, self.swap_collision, self.gamma, self.model_budget_bytes
         )
+
+    def model_within_budget(self) -> TabularModel | None:
+        """`model` when it fits ``model_budget_bytes``, else None: for callers (learners'
+        metrics, planners) whose use of the exact model is optional on big worlds."""
+        try:
+            return self.model
+        except ModelTooLargeError:
+            return None
 
     def __getstate__(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if k not in self._REBUILT}

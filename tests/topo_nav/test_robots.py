@@ -159,21 +159,18 @@ def test_envs_lists_the_warehouse_and_the_topo_map_team(tmp_path, capsys):
 
 
 def test_joint_counts_come_without_the_exact_model():
-    counts = registry.joint_counts("grid-3x3", robots=3)
+    counts, memory = registry.joint_counts("grid-3x3", robots=3)
     assert (counts.num_robots, counts.num_states, counts.num_joint_actions) == (3, 729, 64)
-    assert counts.model_bytes() > 0
+    assert memory == counts.model_bytes()  # no swap collisions on the grid
+    warehouse, swapped = registry.joint_counts("warehouse", robots=4)
+    assert swapped == warehouse.model_bytes(swap_collision=True) > warehouse.model_bytes()
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="until the exact model is built lazily (envcore), constructing a world builds it, "
-    "and the 4-robot warehouse's is over any budget: the listing fails with ModelTooLargeError",
-)
 def test_envs_prints_counts_of_a_world_whose_model_is_over_budget(capsys):
     code, out, err = run(capsys, "envs", "--robots", "4")
     assert code == 0, err
     cells = _row(out, "warehouse").split()
-    assert cells[1:4] == ["4", "2,085,136", "256"] and cells[5] == "*"
+    assert cells[1:4] == ["4", "2,085,136", "256"] and cells[5:7] == ["GiB", "*"]
     assert out.splitlines()[-1].startswith("* over the default budget of an exact model")
     assert "env maze has a team of 2 robots, not 4" in _row(out, "maze")
     assert "env grid-3x3 cannot take 4 robots" in _row(out, "grid-3x3")
