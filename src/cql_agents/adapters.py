@@ -265,10 +265,12 @@ class EnvAdapter:
         if not self.agents:
             raise ValueError(f"{type(self.env).__name__} has no possible_agents")
         counts = []
+        self._action_spaces: dict[str, gymnasium.spaces.Discrete] = {}
         for agent in self.agents:
             space = self.env.action_space(agent)
             if not isinstance(space, gymnasium.spaces.Discrete):
                 raise TypeError(f"action space of {agent} must be Discrete, got {space}")
+            self._action_spaces[agent] = space
             observed = self.env.observation_space(agent)
             if not isinstance(observed, gymnasium.spaces.Space):
                 raise TypeError(
@@ -277,6 +279,10 @@ class EnvAdapter:
             counts.append(int(space.n))
         self.action_counts = tuple(counts)
         self.action_starts = tuple(int(self.env.action_space(a).start) for a in self.agents)
+        self._action_ranges = {
+            agent: range(start, start + n)
+            for agent, start, n in zip(self.agents, self.action_starts, counts, strict=True)
+        }
         self.strides = tuple(int(x) for x in np.cumprod((1,) + self.action_counts[::-1])[-2::-1])
         self.num_joint_actions = int(np.prod(self.action_counts))
         self.state_fn = state_fn
@@ -510,6 +516,28 @@ class EnvAdapter:
         return key.size + self._absent(values)
 
     # ------------------------------------------------------------------ actions and masks
+    def check_actions(self, actions: dict) -> None:
+        """ValueError naming the agent unless every action of `actions` (a user's: `observe`)
+        is one its agent's action space contains (``Discrete.contains``: an int, a numpy integer
+        or a 0-d integer array in range, of a dtype the space's holds), a bool excepted."""
+        for agent, action in actions.items():
+            space = self._action_spaces.get(agent)
+            if space is None:
+                raise ValueError(f"unknown agent {agent!r} in actions; agents are {self.agents}")
+            allowed = self._action_ranges[agent]
+            if type(action) is int and action in allowed:
+                continue  # what `act` and `predict` give: as `contains` says, without its cost
+            try:
+                inside = bool(space.contains(action))
+            except (OverflowError, TypeError, ValueError):  # an int beyond the space's dtype
+                inside = False
+            if not inside or isinstance(action, bool):
+                raise ValueError(
+                    f"action {action!r} of {agent} is not in its action space {space}: expected "
+                    f"an integer in {allowed.start}..{allowed.stop - 1} (an int, a numpy integer "
+                    f"or a 0-d integer array of a dtype that casts to {space.dtype}; not a bool)"
+                )
+
     def joint_index(self, actions: dict) -> int:
         joint = 0
         for agent, start, stride in zip(self.agents, self.action_starts, self.strides, strict=True):

@@ -8,21 +8,16 @@ learners use come from it (`schedules`). What each value means: `docs/algorithm.
 from __future__ import annotations
 
 import math
-import numbers
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 from cql_agents.adapters import DEFAULT_MAX_STATES, STATE_KEYS
 from cql_agents.replay import check_count
-from cql_agents.schedules import Epsilon, PowerDecay, StepSize
+from cql_agents.schedules import Epsilon, PowerDecay, StepSize, as_integer, as_real, finite
 
 TIE_BREAKS = ("value", "uniform")
-
-
-def _real(name: str, value: Any) -> float:
-    if not isinstance(value, numbers.Real) or isinstance(value, bool) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    return float(value)
+# how a field's numbers become Python ones, by its annotation (`TabularConfig._as_python`)
+_CONVERSIONS = {"float": as_real, "float | None": as_real, "int": as_integer}
 
 
 @dataclass(frozen=True)
@@ -45,15 +40,16 @@ class TabularConfig:
     max_states: int = DEFAULT_MAX_STATES
 
     def __post_init__(self) -> None:
+        self._as_python()
         gamma = self.gamma
-        if not isinstance(gamma, numbers.Real) or isinstance(gamma, bool) or not 0 < gamma <= 1:
+        if not isinstance(gamma, float) or not 0 < gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
-        _real("q_init", self.q_init)
-        if _real("explore_start", self.explore_start) > 1:
+        finite("q_init", self.q_init)
+        if finite("explore_start", self.explore_start) > 1:
             raise ValueError(
                 f"explore_start is a probability, must be <= 1, got {self.explore_start}"
             )
-        if _real("temperature_start", self.temperature_start) <= 0:
+        if finite("temperature_start", self.temperature_start) <= 0:
             raise ValueError(
                 "temperature_start must be > 0 (a Boltzmann temperature), got "
                 f"{self.temperature_start!r}"
@@ -64,6 +60,18 @@ class TabularConfig:
         if self.state_key not in STATE_KEYS:
             raise ValueError(f"state_key must be one of {STATE_KEYS}, got {self.state_key!r}")
         self.schedules()  # the schedule objects check their own parameters
+
+    def _as_python(self) -> None:
+        """Every number field's value as a Python float or int when it is a finite number of
+        that kind (numpy's too, 0-d arrays included: `as_real`, `as_integer`), so both backends
+        compute from the same float64 and `save` writes plain JSON; anything else stays as given
+        for the checks to refuse by its own name."""
+        for item in fields(self):
+            convert = _CONVERSIONS.get(str(item.type))
+            value = getattr(self, item.name)
+            number = None if convert is None or value is None else convert(value)
+            if number is not None and math.isfinite(number):
+                object.__setattr__(self, item.name, number)
 
     def schedules(self) -> tuple[StepSize, PowerDecay, PowerDecay]:
         """(step size, exploration probability, Boltzmann temperature) as functions of counts."""
@@ -136,7 +144,7 @@ class HystereticConfig(TabularConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not 0 <= _real("beta", self.beta) <= 1:
+        if not 0 <= finite("beta", self.beta) <= 1:
             raise ValueError(f"beta must be in [0, 1], got {self.beta!r}")
 
     def learner_kwargs(self) -> dict[str, Any]:

@@ -20,15 +20,19 @@ from __future__ import annotations
 
 import numpy as np
 
+from cql_agents.schedules import as_integer
+
 WEYL = 2654435769  # round(2^32 / golden ratio)
 MASK = (1 << 32) - 1
 MAX_COUNT = 2**62  # the largest count or counter a loaded table may hold (no int64 overflow)
 
 
 def check_count(name: str, value: int, low: int) -> int:
-    if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < low:
+    """`value` as a Python int >= `low` (any integer `as_integer` takes), or a ValueError."""
+    count = as_integer(value)
+    if count is None or count < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return int(value)
+    return count
 
 
 def check_values(name: str, array: np.ndarray, low: int | None = None, high: int | None = None):

@@ -11,23 +11,68 @@ backend can read its numbers. The forms (the teams' defaults are in `docs/algori
 - ``epsilon(N) = epsilon_c * max(N, 1) ** -epsilon_p`` with ``0 < epsilon_p < 1/2`` (condition
   (6) of the paper), ``N`` the visits of the least visited pair of the state (``"state"``) or of
   the whole game (``"global"``, the paper's form).
+
+A parameter may be any real number, Python's or numpy's (a 0-d array too, never a bool): each is
+checked and stored as a Python float, so both backends compute in float64 from the same value.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
 
 
-def _positive(name: str, value: float, allow_zero: bool = False) -> float:
-    """`value` as a float, or a ValueError naming `name` (NaN and infinities included: NaN
-    passes every comparison, so ``explore_start=nan`` would silently turn exploration off)."""
-    if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+def as_real(value: Any) -> float | None:
+    """`value` as a Python float when it is a real number (Python's or numpy's of any width, a
+    0-d integer or float array; never a bool), else None. An integer too large for a float is
+    an infinity (so a finiteness check refuses it)."""
+    if isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "iuf":
+        value = value[()]
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not real:
+        return None
+    try:
+        return float(value)
+    except OverflowError:  # an integer beyond a float's range
+        return math.inf if value > 0 else -math.inf
+
+
+def as_integer(value: Any) -> int | None:
+    """`value` as a Python int when it is an integer (Python's, numpy's of any width, a 0-d
+    integer array; never a bool), else None."""
+    if isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "iu":
+        value = value[()]
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool):
+        return None
+    return int(value)
+
+
+def finite(name: str, value: Any) -> float:
+    """`value` as a float (`as_real`), or a ValueError naming `name` when it is not a finite
+    number (NaN passes every comparison: ``explore_start=nan`` would silently turn exploration
+    off)."""
+    number = as_real(value)
+    if number is None or not math.isfinite(number):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if value < 0 or (value == 0 and not allow_zero):
+    return number
+
+
+def _positive(name: str, value: Any, allow_zero: bool = False) -> float:
+    """`value` as a finite float > 0 (>= 0 with `allow_zero`), or a ValueError naming `name`."""
+    number = finite(name, value)
+    if number < 0 or (number == 0 and not allow_zero):
         bound = ">= 0" if allow_zero else "> 0"
         raise ValueError(f"{name} must be {bound}, got {value!r}")
-    return float(value)
+    return number
+
+
+def _store(schedule: Any, field_name: str, value: float) -> None:
+    """Set a frozen schedule's field to its checked float (both backends read the same one)."""
+    object.__setattr__(schedule, field_name, value)
 
 
 @dataclass(frozen=True)
@@ -40,9 +85,9 @@ class PowerDecay:
     name: str = "schedule"
 
     def __post_init__(self) -> None:
-        _positive(f"{self.name}_start", self.start, allow_zero=True)
-        _positive(f"{self.name}_scale", self.scale)
-        _positive(f"{self.name}_power", self.power, allow_zero=True)
+        _store(self, "start", _positive(f"{self.name}_start", self.start, allow_zero=True))
+        _store(self, "scale", _positive(f"{self.name}_scale", self.scale))
+        _store(self, "power", _positive(f"{self.name}_power", self.power, allow_zero=True))
 
     def __call__(self, n: int) -> float:
         return self.start * (1.0 + n / self.scale) ** -self.power
@@ -57,10 +102,15 @@ class StepSize:
 
     def __post_init__(self) -> None:
         if self.constant is not None:
-            if not 0 < _positive("alpha", self.constant) <= 1:
+            constant = _positive("alpha", self.constant)
+            if not 0 < constant <= 1:
                 raise ValueError(f"alpha must be in (0, 1], got {self.constant!r}")
-        elif not 0.5 < _positive("omega", self.omega) <= 1:
-            raise ValueError(f"omega must be in (0.5, 1] for convergence, got {self.omega!r}")
+            _store(self, "constant", constant)
+        else:
+            omega = _positive("omega", self.omega)
+            if not 0.5 < omega <= 1:
+                raise ValueError(f"omega must be in (0.5, 1] for convergence, got {self.omega!r}")
+            _store(self, "omega", omega)
 
     def __call__(self, n: int) -> float:
         return self.constant if self.constant is not None else n**-self.omega
@@ -75,9 +125,11 @@ class Epsilon:
     scope: str = "state"
 
     def __post_init__(self) -> None:
-        _positive("epsilon_c", self.c, allow_zero=True)
-        if not 0 < _positive("epsilon_p", self.p) < 0.5:
+        _store(self, "c", _positive("epsilon_c", self.c, allow_zero=True))
+        p = _positive("epsilon_p", self.p)
+        if not 0 < p < 0.5:
             raise ValueError(f"epsilon_p must be in (0, 0.5) (condition (6)), got {self.p!r}")
+        _store(self, "p", p)
         if self.scope not in ("state", "global"):
             raise ValueError(f"epsilon_scope must be 'state' or 'global', got {self.scope!r}")
 

@@ -11,6 +11,12 @@ Resources and input it guards (each a clear error, before any of it is used):
   estimated when the team is made and whenever hashed keys add states, and refused beyond
   ``max_table_bytes`` (default `default_table_budget`: a quarter of the machine's memory) with
   the estimate; hashed tables hold at most ``max_states`` keys (`cql_agents.adapters`);
+- **numbers**: every hyperparameter, count and seed takes what its Python number type takes,
+  numpy's scalars of any width and 0-d arrays included (never a bool), and is kept as a Python
+  float or int (`cql_agents.config`), so both backends compute from the same float64;
+- **actions** (`observe`): each one its agent's action space contains (``Discrete.contains``:
+  an int, a numpy integer or a 0-d integer array in range; not a bool), else a ValueError
+  naming the agent;
 - **rewards**: non-finite ones are refused naming the agent; rewards that differ between
   agents (a game that is not a team game) get a warning, once per team;
 - **model files** (`load`): the archive's declared sizes are checked before anything is read,
@@ -54,6 +60,7 @@ from cql_agents.learners import (
 from cql_agents.metrics import IntervalStats, Logger, optimal_action_mask
 from cql_agents.progress import ProgressLine
 from cql_agents.replay import MAX_COUNT, TableSpec, check_count, check_spec
+from cql_agents.schedules import as_integer
 from cql_agents.streams import BLOCK, UniformStream
 
 BACKENDS = ("python", "numba")
@@ -195,8 +202,9 @@ class TabularTeam:
         )
         self.step_size, self.explore, self.temperature = self.config.schedules()
         self.backend = backend
-        self.seed = seed
-        seeds = np.random.SeedSequence(seed).spawn(1 + 2 * len(self.adapter.agents))
+        number = as_integer(seed)
+        self.seed = seed if number is None else number  # saved as the JSON integer `load` takes
+        seeds = np.random.SeedSequence(self.seed).spawn(1 + 2 * len(self.adapter.agents))
         self.env_seed = int(seeds[0].generate_state(1)[0])
         self.learners = [
             self._make_learner(k, np.random.default_rng(seeds[1 + 2 * k]))
@@ -375,7 +383,11 @@ class TabularTeam:
         terminations: dict,
         truncations: dict,
     ) -> None:
-        """Learn from one transition (truncation bootstraps, termination does not)."""
+        """Learn from one transition (truncation bootstraps, termination does not).
+
+        Each action is one its agent's Discrete space contains (an int, a numpy integer or a
+        0-d integer array; not a bool)."""
+        self.adapter.check_actions(actions)
         self._check_rewards(rewards)
         keys = self.training.pending_keys
         if keys is None:
@@ -497,9 +509,8 @@ class TabularTeam:
 
         `callback(row)` is called with every logged row; returning False stops training.
         """
-        for name, value in (("total_timesteps", total_timesteps), ("log_interval", log_interval)):
-            if not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        total_timesteps = check_count("total_timesteps", total_timesteps, 1)
+        log_interval = check_count("log_interval", log_interval, 1)
         model = self.adapter.model
         # checked once (before the optimal-action mask, whose value iteration would not
         # converge): the compiled kernel reads rewards from the model's table, not from `step`
@@ -896,12 +907,15 @@ class CQL(TabularTeam):
         **kwargs,
     ) -> None:
         n = len(as_parallel(env).possible_agents)
-        if isinstance(k, int) and not isinstance(k, bool):
-            m = k * (n + 2) if m is None else m
-            if isinstance(m, int) and m < k * (n + 2):
+        size = as_integer(k)
+        if size is not None:  # else CQLConfig refuses k
+            bound = size * (n + 2)
+            m = bound if m is None else m
+            history = as_integer(m)
+            if history is not None and history < bound:
                 raise ValueError(
-                    f"m (history length) must be an integer >= k(N+2) = {k * (n + 2)} "
-                    f"for k={k}, N={n} (Theorem 1), got {m!r}"
+                    f"m (history length) must be an integer >= k(N+2) = {bound} "
+                    f"for k={size}, N={n} (Theorem 1), got {m!r}"
                 )
         super().__init__(
             env,

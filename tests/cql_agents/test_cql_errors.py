@@ -108,9 +108,9 @@ def test_hysteretic_beta(env, beta, match):
 
 @pytest.mark.parametrize("bad", [0, -5, 2.5, "10"])
 def test_learn_arguments(env, bad):
-    with pytest.raises(ValueError, match="total_timesteps must be a positive integer"):
+    with pytest.raises(ValueError, match="total_timesteps must be an integer >= 1"):
         CQL(env).learn(bad)
-    with pytest.raises(ValueError, match="log_interval must be a positive integer"):
+    with pytest.raises(ValueError, match="log_interval must be an integer >= 1"):
         CQL(env).learn(10, log_interval=bad)
 
 
