@@ -1,6 +1,7 @@
 """topo_nav_env: team navigation worlds on topological maps as PettingZoo environments.
 
-Importing the package registers the worlds with PettingZoo::
+Importing the package registers the worlds with PettingZoo's env registry (PettingZoo >= 1.27;
+older versions have none, and the world modules below are the way in)::
 
     pettingzoo.make("parallel", "topo_nav/grid-v0", size=3)
     pettingzoo.make("aec", "topo_nav/maze-v0")
@@ -12,7 +13,15 @@ Each world module (`grid_v0`, `maze_v0`, `topo_v0`) has `env()` (AEC), `parallel
 belief) and their Monte-Carlo evaluation on common random numbers.
 """
 
-from pettingzoo import register
+from typing import Any
+
+try:
+    from pettingzoo import register
+except ImportError:  # PettingZoo < 1.27: no env registry
+
+    def register(*args: Any, **kwargs: Any) -> None:
+        """Nothing to register with: `pettingzoo.make` needs PettingZoo >= 1.27."""
+
 
 from topo_nav_env import grid_v0, maze_v0, solve, topo_v0, vector
 from topo_nav_env.core import TeamNavEnv, World

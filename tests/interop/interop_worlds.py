@@ -1,0 +1,35 @@
+"""What the client tests share: the worlds, the observation formats, short episodes, examples."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from topo_nav_env import WORLDS
+
+ROOT = Path(__file__).resolve().parents[2]
+MAX_CYCLES = 25  # short episodes: every test sees truncation or termination
+FLOAT_TYPES = ("one_hot", "coords")
+# ``None``: the world's default (``"pose"``), so those cases run before ``obs_type`` exists
+OBS_TYPES = [None, *(pytest.param(t, marks=pytest.mark.needs_env_api) for t in FLOAT_TYPES)]
+NAMES = sorted(WORLDS)
+
+
+def make_world(name: str, obs_type: str | None = None, *, aec: bool = False, **kwargs):
+    """World `name` (parallel, or AEC with ``aec=True``), short episodes, its default map."""
+    if obs_type is not None:
+        kwargs["obs_type"] = obs_type
+    module = WORLDS[name]
+    return (module.env if aec else module.parallel_env)(max_cycles=MAX_CYCLES, **kwargs)
+
+
+def load_example(name: str) -> ModuleType:
+    """``examples/<name>.py`` as a module (the examples are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
