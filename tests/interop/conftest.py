@@ -1,4 +1,5 @@
-"""Skip, with the reason, the client tests that need parts of issue 16's env API not merged yet.
+"""The client tests' setup: one torch thread, and a skip (with the reason) for the tests that need
+parts of issue 16's env API not merged yet.
 
 Tests marked ``needs_env_api`` use ``obs_type`` on the worlds, the ``collision`` key in reset
 infos and ``belief_dtype`` on `BeliefStateWrapper`. Once all three are in, nothing is skipped
@@ -7,6 +8,7 @@ here and this hook (with the marker) can go.
 
 from __future__ import annotations
 
+import importlib.util
 import inspect
 
 import pytest
@@ -42,3 +44,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if item.get_closest_marker("needs_env_api"):
             item.add_marker(skip)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """Small networks on 2 shared cores: a second thread costs more than it brings."""
+    if importlib.util.find_spec("torch") is not None:
+        import torch
+
+        torch.set_num_threads(1)

@@ -86,7 +86,6 @@ def _trained_parameters(example, obs_type: str) -> np.ndarray:
 @pytest.mark.needs_env_api
 @pytest.mark.parametrize("obs_type", FLOAT_TYPES)
 def test_sb3_ppo_trains_the_same_for_one_seed(obs_type, example):
-    torch.set_num_threads(1)
     first = _trained_parameters(example, obs_type)
     assert np.isfinite(first).all()
     assert np.array_equal(first, _trained_parameters(example, obs_type))
