@@ -1,9 +1,27 @@
 #!/usr/bin/env bash
-# Install everything the tests need into .venv, lint, then run the whole test suite.
+# Install everything the tests need into .venv, lint, then run the whole test suite; then run the
+# worlds' suite once more on the oldest supported PettingZoo, Gymnasium and NumPy.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source scripts/setup.sh "dev,sb3,fast,plot,ray"
+source scripts/setup.sh "dev,sb3,fast,plot,ray,interop"
 ruff check src tests benchmarks examples
 ruff format --check src tests benchmarks examples
 mypy  # reads [tool.mypy] in pyproject.toml: src/
 python -m pytest -q "$@"
+
+# The floors: pyproject's ">=" pins of the core dependencies as "==", in a light second venv
+# (.venv-floor, no torch). PettingZoo < 1.27 has no env registry, so the two tests of
+# pettingzoo.make are left out there.
+floors="$(python - <<'PY'
+import re
+import tomllib
+
+with open("pyproject.toml", "rb") as f:
+    dependencies = tomllib.load(f)["project"]["dependencies"]
+print(" ".join(re.sub(r">=", "==", d) for d in dependencies))
+PY
+)"
+VENV="$PWD/.venv-floor" PINS="$floors" bash scripts/setup.sh dev
+.venv-floor/bin/python -m pytest -q tests/topo_nav_env \
+    --deselect tests/topo_nav_env/test_envs.py::test_pettingzoo_make \
+    --deselect tests/topo_nav_env/test_envs.py::test_make_passes_keyword_arguments
