@@ -2,7 +2,7 @@
 
 ```bash
 pip install "topo-nav[interop]"
-python examples/benchmarl_mappo.py                        # 2x2 grid, MAPPO, 12,000 frames (~30 s)
+python examples/benchmarl_mappo.py                        # 2x2 grid, MAPPO, 12,000 frames (~35 s of CPU)
 python examples/benchmarl_mappo.py --algorithm ippo --size 3 --frames 200000
 ```
 

@@ -2,7 +2,7 @@
 
 ```bash
 pip install "topo-nav[interop]"
-python examples/supersuit_sb3_ppo.py                    # 2x2 grid, 20,000 steps (~30 s)
+python examples/supersuit_sb3_ppo.py                    # 2x2 grid, 20,000 steps (~10 s of CPU)
 python examples/supersuit_sb3_ppo.py --size 3 --timesteps 200000
 ```
 

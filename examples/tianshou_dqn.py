@@ -2,7 +2,7 @@
 
 ```bash
 pip install "topo-nav[interop]"
-python examples/tianshou_dqn.py                 # 2x2 grid, 5 epochs (~30 s)
+python examples/tianshou_dqn.py                 # 2x2 grid, 5 epochs (~30 s of CPU)
 python examples/tianshou_dqn.py --size 3 --epochs 20
 ```
 

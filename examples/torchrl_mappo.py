@@ -2,7 +2,7 @@
 
 ```bash
 pip install "topo-nav[interop]"
-python examples/torchrl_mappo.py                 # 2x2 grid, 12 iterations (~30 s)
+python examples/torchrl_mappo.py                 # 2x2 grid, 12 iterations (~30 s of CPU)
 python examples/torchrl_mappo.py --size 3 --iterations 100
 ```
 
