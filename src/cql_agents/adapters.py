@@ -312,9 +312,23 @@ class EnvAdapter:
         )
         self._keys = self._make_keys()
         self._absent: _HashedKey | None = None  # joint keys with agents gone (dense keys only)
+        self.sparse = False  # `sparse_keys`: dense key ranges numbered as seen instead
         self._check_integer_observations()
 
     # ------------------------------------------------------------------ state keys
+    def sparse_keys(self) -> None:
+        """Number every state key in order of first sight (``tables="sparse"``): the learners'
+        tables then hold the visited states only, however large the observation space."""
+        if self.keyed_by == "observation":
+            labels = [f"{agent}'s observations" for agent in self.agents]
+        else:
+            labels = ["the joint observations" if self.keyed_by != "state" else "env.state()"]
+        self._keys = [
+            key if isinstance(key, _HashedKey) else self._hashed(label)
+            for key, label in zip(self._keys, labels, strict=True)
+        ]
+        self.sparse = True
+
     def _check_integer_observations(self) -> None:
         """Warn when keys are hashed from spaces that are not integer-valued (continuous
         observations: the tables grow by about a row a step, up to `max_states`); refuse a

@@ -20,6 +20,9 @@ TIE_BREAKS = ("value", "uniform")
 _CONVERSIONS = {"float": as_real, "float | None": as_real, "int": as_integer}
 
 
+TABLES = ("auto", "dense", "sparse")  # `TabularTeam`'s ``tables``
+
+
 @dataclass(frozen=True)
 class TabularConfig:
     """What every tabular learner takes (see `TabularTeam` for each field)."""
@@ -38,6 +41,7 @@ class TabularConfig:
     buffer_size: int = 1_000_000
     state_key: str = "observation"
     max_states: int = DEFAULT_MAX_STATES
+    tables: str = "auto"
 
     def __post_init__(self) -> None:
         self._as_python()
@@ -57,6 +61,8 @@ class TabularConfig:
         check_count("replay", self.replay, 0)
         check_count("buffer_size", self.buffer_size, 1)
         check_count("max_states", self.max_states, 1)
+        if self.tables not in TABLES:
+            raise ValueError(f"tables must be one of {TABLES}, got {self.tables!r}")
         if self.state_key not in STATE_KEYS:
             raise ValueError(f"state_key must be one of {STATE_KEYS}, got {self.state_key!r}")
         self.schedules()  # the schedule objects check their own parameters

@@ -35,7 +35,7 @@ import warnings
 import zipfile
 import zlib
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -129,6 +129,10 @@ class TabularTeam:
         state_fn: ``state_fn(env) -> value`` replaces the state key (centralised, like "state").
         max_states: the most state keys a hashed table numbers (keys of observations that are
             not small integer spaces, see `cql_agents.adapters`); reaching it is an error.
+        tables: "dense" (a row for every state key of an integer observation space, allocated
+            up front), "sparse" (rows for the states visited only, numbered as first seen, at
+            most ``max_states``: for many robots) or "auto" (default: dense when it fits
+            ``max_table_bytes``, else sparse); saved as decided. The numba backend needs dense.
         max_table_bytes: refuse tables (estimated as arrays, replay buffers full) larger than
             this; default `default_table_budget()`. Not saved with the model.
         backend: "python", or "numba" for envs with an exact model (needs the ``[fast]`` extra).
@@ -142,7 +146,7 @@ class TabularTeam:
     config_class: type[TabularConfig] = TabularConfig
     central = False
     default_state_key = "observation"
-    saved_before: dict[str, Any] = {"replay": 0}  # `load`: values of options added later
+    saved_before: dict[str, Any] = {"replay": 0, "tables": "dense"}  # `load`: older files
 
     def __init__(
         self,
@@ -164,6 +168,7 @@ class TabularTeam:
         state_key: str | None = None,
         state_fn: Callable | None = None,
         max_states: int = DEFAULT_MAX_STATES,
+        tables: str = "auto",
         max_table_bytes: int | None = None,
         backend: str = "python",
         **algorithm_options: Any,
@@ -176,9 +181,9 @@ class TabularTeam:
         )
         self.adapter = EnvAdapter(env, state_fn, state_key, max_states)
         self.env = self.adapter.env
-        model = self.adapter.model
         if gamma is None:
-            gamma = model.gamma if model is not None else 0.95
+            base = self.adapter.base  # a topo_nav world's own discount, with or without a model
+            gamma = float(base.gamma) if hasattr(base, "joint_state") else 0.95
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if backend == "numba":
@@ -198,6 +203,7 @@ class TabularTeam:
             buffer_size=buffer_size,
             state_key=state_key,
             max_states=max_states,
+            tables=tables,
             **algorithm_options,
         )
         self.step_size, self.explore, self.temperature = self.config.schedules()
@@ -211,6 +217,20 @@ class TabularTeam:
             for k in range(1 if self.central else len(self.adapter.agents))
         ]
         rows = [self.adapter.num_states(k) or 0 for k in range(len(self.learners))]
+        tables = self.config.tables
+        if tables == "auto":  # sparse when dense rows would not fit but a visited state does
+            budget, one = self.max_table_bytes, [1] * len(self.learners)
+            too_big = self._table_bytes(rows) > budget and self._table_bytes(one) <= budget
+            tables = "sparse" if too_big else "dense"
+        if tables == "sparse":
+            self.adapter.sparse_keys()
+            rows = [0] * len(self.learners)
+        self.config = replace(self.config, tables=tables)  # saved as decided
+        if backend == "numba" and self.adapter.sparse:
+            raise ValueError(
+                "backend='numba' needs dense tables (tables='dense', within max_table_bytes); "
+                "sparse tables (the states visited only) run on backend='python'"
+            )
         self._check_table_bytes(rows)
         for learner, count in zip(self.learners, rows, strict=True):
             learner.ensure_states(count)
@@ -272,14 +292,21 @@ class TabularTeam:
                 learner.ensure_states(key + 1)
         return keys
 
-    def _check_table_bytes(self, rows: list[int]) -> None:
-        """ValueError with the estimate when the learners' tables, with ``rows[k]`` states for
-        learner k and full replay buffers, would take more than ``max_table_bytes``."""
+    def _table_bytes(self, rows: list[int]) -> int:
+        """Bytes of the learners' tables with ``rows[k]`` states for learner k and full replay
+        buffers."""
         per_state = [learner.state_bytes() for learner in self.learners]
         buffers = sum(learner.buffer_bytes() for learner in self.learners)
-        total = sum(n * size for n, size in zip(rows, per_state, strict=True)) + buffers
+        return sum(n * size for n, size in zip(rows, per_state, strict=True)) + buffers
+
+    def _check_table_bytes(self, rows: list[int]) -> None:
+        """ValueError with the estimate when the learners' tables (`_table_bytes`) would take
+        more than ``max_table_bytes``."""
+        total = self._table_bytes(rows)
         if total <= self.max_table_bytes:
             return
+        per_state = [learner.state_bytes() for learner in self.learners]
+        buffers = sum(learner.buffer_bytes() for learner in self.learners)
         parts = [
             f"{n:,} states x {size:,} bytes for robot {k}"
             for k, (n, size) in enumerate(zip(rows, per_state, strict=True))
@@ -544,7 +571,8 @@ class TabularTeam:
         check_rewards = self._check_rewards
         world = adapter.base  # the exact model's true state: ground truth for the metric only
         keys_of: Callable[[dict], list[int | None]]
-        if adapter.keyed_by == "model":  # the joint pose every robot observes is the world's state
+        if adapter.key_is_joint_pose and adapter.keyed_by == "model":
+            # the joint pose every robot observes is the world's state, and the key its index
 
             def keys_of(_observations: dict) -> list[int | None]:
                 return [world.joint_state] * num_learners
@@ -892,7 +920,7 @@ class CQL(TabularTeam):
 
     learner_class = CoordinatedQLearner
     config_class = CQLConfig
-    saved_before = {"replay": 0, "tie_break": "uniform"}
+    saved_before = {"replay": 0, "tables": "dense", "tie_break": "uniform"}
 
     def __init__(
         self,
