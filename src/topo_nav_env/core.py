@@ -28,6 +28,7 @@ the simulation state, ``np_random`` included; the copy continues the same trajec
 
 from __future__ import annotations
 
+import numbers
 import weakref
 from bisect import bisect_left, bisect_right
 from collections.abc import Sequence
@@ -498,6 +499,7 @@ class TeamNavEnv(ParallelEnv):
         self._next_uniform = 0
         self._set_state(self._dynamics.start_state)
         self._cycles = 0
+        self._reset_called = False
         self.last_collision = False
 
     _REBUILT = ("model", "_dynamics", "_memo", "_robot_rows")  # what pickling leaves out
@@ -589,6 +591,7 @@ class TeamNavEnv(ParallelEnv):
         self._set_state(state)
         self._cycles = 0
         self.last_collision = False
+        self._reset_called = True
         self.agents = self.possible_agents[:]
         obs = self._dynamics.observation(state)
         return dict.fromkeys(self.agents, obs), {
@@ -612,26 +615,37 @@ class TeamNavEnv(ParallelEnv):
             raise ValueError(f"options['state'] {value!r} is terminal")
         return state
 
-    def _raise_for_actions(self, actions: Any) -> None:
+    def _checked_actions(self, actions: Any) -> dict[str, int]:
+        """`actions` as Python ints once the checks the hot path leaves out pass (any value
+        ``action_space.contains`` takes: numpy integers of every width, 0-d integer arrays; bools
+        are refused), else the error naming the agent or value."""
         if not isinstance(actions, dict):
             raise TypeError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
         for agent in actions:
             if agent not in self.possible_agents:
                 raise ValueError(f"unknown agent {agent!r} in actions; agents: {self.agents}")
+        checked = {}
         for agent in self.agents:
             if agent not in actions:
                 raise ValueError(f"no action for {agent}: every live agent must act")
             a = actions[agent]
-            if type(a) not in _INT_TYPES:
+            integer = isinstance(a, numbers.Integral) or (
+                isinstance(a, np.ndarray) and a.shape == () and np.issubdtype(a.dtype, np.integer)
+            )
+            if not integer or isinstance(a, bool | np.bool_):
                 raise TypeError(f"action of {agent} must be an integer, got {a!r}")
-            if 0 <= a < self._action_space.n:
-                continue
-            raise ValueError(f"action {a!r} of {agent} is outside Discrete({self._action_space.n})")
-        raise AssertionError("unreachable")  # pragma: no cover
+            if not self._action_space.contains(a):
+                raise ValueError(
+                    f"action {a!r} of {agent} is outside Discrete({self._action_space.n})"
+                )
+            checked[agent] = int(a)
+        return checked
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         agents = self.agents
         if not agents:
+            if not self._reset_called:
+                raise ValueError("step() called before reset(): call reset() first")
             raise ValueError("step() called after every agent is done; call reset() first")
         # validate the actions and draw the outcome in one pass (this is the hot path)
         i = self._next_uniform
@@ -648,9 +662,9 @@ class TeamNavEnv(ParallelEnv):
                     if type(a) not in _INT_TYPES:
                         raise KeyError(agent)
             except (KeyError, TypeError):
-                self._raise_for_actions(actions)
+                return self.step(self._checked_actions(actions))
             if len(actions) != len(self._action_tables):
-                self._raise_for_actions(actions)
+                return self.step(self._checked_actions(actions))
             row = memo[key] or self._dynamics.memo_row(key)
             width = len(row) >> 1
             state, reward, collision, terminated, obs = row[
@@ -674,9 +688,9 @@ class TeamNavEnv(ParallelEnv):
                     poses.append(target)
                     nodes.append(node)
             except (KeyError, TypeError):
-                self._raise_for_actions(actions)
+                return self.step(self._checked_actions(actions))
             if len(actions) != len(poses):
-                self._raise_for_actions(actions)
+                return self.step(self._checked_actions(actions))
             here, margin = self._nodes, dynamics.margin
             if here == dynamics.goals:  # terminal: only set_sim_state leaves agents there
                 outcome = dynamics.terminal_outcome(self._state)
@@ -747,6 +761,7 @@ class TeamNavEnv(ParallelEnv):
         self._cycles = int(state["cycles"])
         self.last_collision = bool(state["last_collision"])
         self.agents = list(state["agents"])
+        self._reset_called = True
 
     def _frame_args(self) -> tuple:
         poses = self._dynamics.decode(self._state)

@@ -166,6 +166,11 @@ class TopologicalMap:
         """A graph map from ``{node: neighbours}``; edges are made undirected."""
         neighbours: dict[Hashable, set[Hashable]] = {}
         for node, near in adjacency.items():
+            if isinstance(near, str | bytes) or not isinstance(near, Iterable):
+                raise ValueError(
+                    f"the neighbours of node {node!r} must be a list of node names, got {near!r}"
+                    + (" (a string is not split into names)" if isinstance(near, str) else "")
+                )
             neighbours.setdefault(node, set())
             for other in near:
                 if other == node:

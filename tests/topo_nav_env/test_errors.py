@@ -49,7 +49,7 @@ def test_out_of_range_action_names_the_agent_and_value(env, bad, agent):
 
 
 @pytest.mark.parametrize(
-    "bad", [1.0, 2.5, True, False, "1", None, np.float64(1.0), np.array(1), [1]]
+    "bad", [1.0, 2.5, True, False, "1", None, np.float64(1.0), np.array(1.0), [1]]
 )
 @pytest.mark.parametrize("agent", ["robot_0", "robot_1"])
 def test_non_integer_action_names_the_agent(env, bad, agent):
@@ -80,8 +80,8 @@ def test_numpy_integer_actions_are_accepted(env):
 
 def test_step_after_done():
     env = grid_v0.parallel_env(max_cycles=2)
-    with pytest.raises(ValueError, match=r"step\(\) called after every agent is done"):
-        env.step({"robot_0": 0, "robot_1": 0})  # before any reset
+    with pytest.raises(ValueError, match=r"step\(\) called before reset\(\)"):
+        env.step({"robot_0": 0, "robot_1": 0})
     env.reset(seed=0)
     env.step({"robot_0": 0, "robot_1": 0})
     env.step({"robot_0": 0, "robot_1": 0})
