@@ -7,15 +7,13 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
-import pytest
-
 from topo_nav_env import WORLDS
 
 ROOT = Path(__file__).resolve().parents[2]
 MAX_CYCLES = 25  # short episodes: every test sees truncation or termination
 FLOAT_TYPES = ("one_hot", "coords")
 # ``None``: the world's default (``"pose"``), so those cases run before ``obs_type`` exists
-OBS_TYPES = [None, *(pytest.param(t, marks=pytest.mark.needs_env_api) for t in FLOAT_TYPES)]
+OBS_TYPES = [None, *FLOAT_TYPES]
 NAMES = sorted(WORLDS)
 
 

@@ -20,7 +20,6 @@ from interop_worlds import FLOAT_TYPES, load_example  # noqa: E402
 FRAMES = 400
 
 pytestmark = [
-    pytest.mark.needs_env_api,
     pytest.mark.filterwarnings("ignore::DeprecationWarning"),  # BenchMARL on newer TorchRL
     pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning"),
 ]

@@ -83,7 +83,6 @@ def _trained_parameters(example, obs_type: str) -> np.ndarray:
     return torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach().numpy()
 
 
-@pytest.mark.needs_env_api
 @pytest.mark.parametrize("obs_type", FLOAT_TYPES)
 def test_sb3_ppo_trains_the_same_for_one_seed(obs_type, example):
     first = _trained_parameters(example, obs_type)
@@ -91,7 +90,6 @@ def test_sb3_ppo_trains_the_same_for_one_seed(obs_type, example):
     assert np.array_equal(first, _trained_parameters(example, obs_type))
 
 
-@pytest.mark.needs_env_api
 def test_example_trains_and_reports(example, capsys):
     model = example.main(["--timesteps", "256", "--copies", "2"])
     assert model.num_timesteps >= 256
@@ -145,7 +143,6 @@ WRAPPERS = {
 }
 
 
-@pytest.mark.needs_env_api
 @pytest.mark.parametrize("obs_type", FLOAT_TYPES)
 @pytest.mark.parametrize("wrapper", sorted(WRAPPERS))
 def test_observation_wrapper(wrapper, obs_type):

@@ -66,7 +66,6 @@ def test_collection_replays_on_the_aec_world(name, obs_type, example):
             assert first.info.collision[t] == world.infos[agents[0]]["collision"]
 
 
-@pytest.mark.needs_env_api
 def test_example_trains(example, capsys):
     result = example.main(["--epochs", "1", "--epoch-steps", "200", "--envs", "2"])
     assert result.train_step >= 200 and np.isfinite(result.best_reward)

@@ -65,14 +65,12 @@ def replay_matches(make, seed: int) -> None:
             )
 
 
-@pytest.mark.needs_env_api
 @pytest.mark.parametrize("obs_type", OBS_TYPES)
 @pytest.mark.parametrize("name", NAMES)
 def test_every_world_checks_and_replays(name, obs_type):
     replay_matches(lambda: make_world(name, obs_type), seed=3)
 
 
-@pytest.mark.needs_env_api
 @pytest.mark.parametrize(
     "output, options",
     [("mls", {}), ("belief", {}), ("belief", {"belief_dtype": np.float32})],
@@ -92,7 +90,6 @@ def test_belief_wrapper_checks_and_replays(output, options):
         assert env.observation_spec["robot", "observation"].dtype == expected
 
 
-@pytest.mark.needs_env_api
 def test_example_trains_and_reports(capsys):
     example = load_example("torchrl_mappo")
     returns = example.main(["--iterations", "2", "--frames-per-batch", "200"])
