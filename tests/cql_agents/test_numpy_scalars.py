@@ -52,7 +52,12 @@ def grid():
 def test_every_number_field_is_covered():
     """A config field added later must be a float, an int or a string (or this test, and the
     conversions of `TabularConfig._as_python`, need updating)."""
-    covered = {name for name, _, _ in FLOATS + INTS} | {"state_key", "epsilon_scope", "tie_break"}
+    covered = {name for name, _, _ in FLOATS + INTS} | {
+        "state_key",
+        "tables",
+        "epsilon_scope",
+        "tie_break",
+    }
     for config in (TabularConfig, CQLConfig, DistributedQConfig, HystereticConfig):
         assert {f.name for f in fields(config)} <= covered
         assert {str(f.type) for f in fields(config)} <= {"float", "float | None", "int", "str"}
