@@ -10,8 +10,8 @@ mypy  # reads [tool.mypy] in pyproject.toml: src/
 python -m pytest -q "$@"
 
 # The floors: pyproject's ">=" pins of the core dependencies as "==", in a light second venv
-# (.venv-floor, no torch). PettingZoo < 1.27 has no env registry, so the two tests of
-# pettingzoo.make are left out there.
+# (.venv-floor, no torch). PettingZoo < 1.27 has no env registry: the tests of pettingzoo.make
+# skip themselves there.
 floors="$(python - <<'PY'
 import re
 import tomllib
@@ -22,6 +22,4 @@ print(" ".join(re.sub(r">=", "==", d) for d in dependencies))
 PY
 )"
 VENV="$PWD/.venv-floor" PINS="$floors" bash scripts/setup.sh dev
-.venv-floor/bin/python -m pytest -q tests/topo_nav_env \
-    --deselect tests/topo_nav_env/test_envs.py::test_pettingzoo_make \
-    --deselect tests/topo_nav_env/test_envs.py::test_make_passes_keyword_arguments
+.venv-floor/bin/python -m pytest -q tests/topo_nav_env

@@ -72,6 +72,13 @@ def test_topo_variants_pass_the_api_tests(kwargs):
 
 
 # --------------------------------------------------------------------------- registration
+# PettingZoo's env registry (pettingzoo.make) came with 1.27; CI also runs on the floor, 1.24.3
+needs_registry = pytest.mark.skipif(
+    not hasattr(pettingzoo, "make"), reason="pettingzoo.make needs PettingZoo >= 1.27"
+)
+
+
+@needs_registry
 @pytest.mark.parametrize("name", IDS)
 def test_pettingzoo_make(name):
     kwargs = {"size": 3} if name == "grid-v0" else {}
@@ -89,6 +96,7 @@ def test_pettingzoo_make(name):
     assert topo_nav_env.WORLDS[name].parallel_env().metadata["name"] == name.replace("-", "_")
 
 
+@needs_registry
 def test_make_passes_keyword_arguments():
     env = pettingzoo.make("parallel", "topo_nav/grid-v0", size=2, max_cycles=7)
     assert env.unwrapped.model.num_states == 16

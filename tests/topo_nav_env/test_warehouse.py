@@ -50,6 +50,9 @@ def test_render(capsys):
     assert capsys.readouterr().out
 
 
+@pytest.mark.skipif(
+    not hasattr(pettingzoo, "make"), reason="pettingzoo.make needs PettingZoo >= 1.27"
+)
 def test_registered_with_pettingzoo():
     assert topo_nav_env.WORLDS["warehouse-v0"] is warehouse_v0
     par = pettingzoo.make("parallel", "topo_nav/warehouse-v0", **WORLDS["3-robots"])
