@@ -220,8 +220,8 @@ def test_counts_near_int32_and_beyond_the_schedule_tables(cls):
         return team
 
     algo = loop.CQL if cls is CQL else loop.INDEPENDENT_Q
-    assert pack(cls(WORLDS["grid2"](), seed=4), algo, 10_000)["n_s"].dtype == np.int32
-    assert pack(make("python"), algo, 10_000)["n_s"].dtype == np.int64
+    assert pack(cls(WORLDS["grid2"](), seed=4), algo, 10_000)[0].n_s.dtype == np.int32
+    assert pack(make("python"), algo, 10_000)[0].n_s.dtype == np.int64
     python = make("python").learn(10_000, log_interval=500)
     numba = make("numba").learn(10_000, log_interval=500)
     assert max(python.learners[0].n_s) > 2**31

@@ -77,22 +77,19 @@ def snapshot(team) -> dict:
 def compiled_filter(wrapper):
     """The kernel's belief arrays for `wrapper` and functions stepping them like the wrapper."""
     from cql_agents.fast import loop
-    from cql_agents.fast.state import _belief_write_back, belief_state, belief_tables
+    from cql_agents.fast.state import belief_arrays, belief_write_back
 
-    model = wrapper.unwrapped.model
-    tables = wrapper.filter_tables()
-    tab, bel = belief_tables(wrapper, model), belief_state(wrapper, model)
-    args = (tables["sensor_noise"], tables["uniform_block"])
+    belief = belief_arrays(wrapper, wrapper.unwrapped.model)
 
     def step(state, joint, terminated):
-        loop._belief_step(state, joint, terminated, *args, tab, wrapper.sensor_rng, bel)
-        assert not bel[loop.S_INTS][loop.B_ERROR]
-        _belief_write_back(wrapper, bel)
+        loop._belief_step(state, joint, terminated, belief)
+        assert not belief.state.ints[loop.B_ERROR]
+        belief_write_back(wrapper, belief.state)
 
     def reset(state):
-        loop._belief_reset(state, *args, tables["factored"], tab, wrapper.sensor_rng, bel)
-        assert not bel[loop.S_INTS][loop.B_ERROR]
-        _belief_write_back(wrapper, bel)
+        loop._belief_reset(state, belief)
+        assert not belief.state.ints[loop.B_ERROR]
+        belief_write_back(wrapper, belief.state)
 
     return step, reset
 

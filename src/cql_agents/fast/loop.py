@@ -4,7 +4,9 @@
 logging boundary when asked to (so a Python callback can run between chunks). It mirrors, draw
 for draw and float operation for float operation, `TeamNavEnv.step`/`reset` (and the belief
 wrapper's `step`/`reset`), the learners of `cql_agents.learners`, `cql_agents.bap` and the
-counters of `TabularTeam.learn`:
+counters of `TabularTeam.learn`. Its arguments are grouped by meaning in the named tuples below
+(numba passes them as structs, `state.py` builds them): `Hyper`, `Env`, `Belief`, `Streams`,
+`Learners`, `Layout`, `Progress`, `Scratch`.
 
 - the learners' state is one record per joint state ``s`` (see `state.state_records`), every
   robot's row side by side, so the decisions and updates at ``s`` touch a few adjacent cache
@@ -20,29 +22,32 @@ counters of `TabularTeam.learn`:
 - the loop is bound by memory latency (the tables are larger than L2), so it asks for the next
   state's record, head rows and optimal-action row as soon as that state is known
   (`_prefetch`, a hint that never changes a result), and, before the joint action is known,
-  for the records of its likely next states (``iparams[I_SPECULATE]``, chosen per algorithm by
+  for the records of its likely next states (``Hyper.speculate``, chosen per algorithm by
   measurement in `state.SPECULATE`);
-- a stream buffer holds ``spos[r, 1]`` draws of which ``spos[r, 0]`` are read; it is refilled
-  with the next `BLOCK` draws of the robot's Generator (``rng.random()`` one at a time, the same
-  values as ``rng.random(BLOCK)``) exactly when the Python `UniformStream` would be;
-- schedules at visit counts below ``sched.shape[1]`` are looked up in tables the schedule objects
-  computed (see `state.schedule_tables`), larger counts use the same ``pow`` expression;
-- experience replay (`_replay`): each robot's ring of its last transitions, ``buffers[f][r, slot]``
-  (one array per field) and ``counters[r] = [added, draws]``, replayed in the Weyl order of
-  `cql_agents.replay` (no random draws), so the replayed updates repeat the Python ones exactly;
-  the order being known ahead, it requests the next step's replayed records and the ring entries
-  of the step after (CQL on the maze, CPU steps/s: 585-617k against 450k without, busy machine);
-- `_decide`, `_biased_play` and `_learn` are inlined by numba itself (``inline="always"``, at
-  the Numba IR level, before LLVM): measured on the maze, CQL +30% CPU steps/s, IndependentQ
-  +50%, CentralQ +60%, compiling ~1 s longer;
-- with ``iparams[I_BELIEF]``, `BeliefStateWrapper`'s sensor and exact filter run after every env
-  step and reset (`_belief_step`, `_belief_reset`): the sensor's own Generator and 1024-draw
-  buffer, the factored filter's per-robot blocks with the products added in the wrapper's
-  order, the joint (sparse) fallback on preallocated support arrays (entries merged in input
-  order through a state-indexed slot table, then sorted), and an error flag where the wrapper
-  would restart a belief of zero likelihood. The learners key on the most likely state
-  (``key``), the env and the optimal-action counter on the true state (``s``); on a bare world
-  ``key`` is ``s`` and no belief code runs (measured: no loss on the bare maze);
+- a stream buffer holds ``pos[r, 1]`` draws of which ``pos[r, 0]`` are read; it is refilled
+  with the next `Streams.block` draws of the robot's Generator (``rng.random()`` one at a time,
+  the same values as ``rng.random(block)``) exactly when the Python `UniformStream` would be;
+- schedules at visit counts below ``schedules.shape[1]`` are looked up in tables the schedule
+  objects computed (see `state.schedule_tables`), larger counts use the same ``pow`` expression;
+- experience replay (`_replay`): each robot's ring of its last transitions, ``ring.<field>[r,
+  slot]`` (one array per field) and ``counters[r] = [added, draws]``, replayed in the Weyl
+  order of `cql_agents.replay` (no random draws), so the replayed updates repeat the Python ones
+  exactly; the order being known ahead, it requests the next step's replayed records and the
+  ring entries of the step after (CQL on the maze, CPU steps/s: 585-617k against 450k without,
+  busy machine);
+- the functions a step runs (`_decide_team`, `_decide`, `_biased_play`, `_env_advance`,
+  `_observe`, `_learn`, `_replay`, ...) are inlined by numba itself (``inline="always"``, at the
+  Numba IR level, before LLVM): measured on the maze, CQL +30% CPU steps/s, IndependentQ +50%,
+  CentralQ +60%, compiling ~1 s longer; `_replay` as a call (its named tuples flattened into
+  ~200 arguments) was 10-15% slower;
+- with ``Belief.on``, `BeliefStateWrapper`'s sensor and exact filter run after every env step
+  and reset (`_belief_step`, `_belief_reset`): the sensor's own Generator and 1024-draw buffer,
+  the factored filter's per-robot blocks with the products added in the wrapper's order, the
+  joint (sparse) fallback on preallocated support arrays (entries merged in input order through
+  a state-indexed slot table, then sorted), and an error flag where the wrapper would restart a
+  belief of zero likelihood. The learners key on the most likely state (``key``), the env and
+  the optimal-action counter on the true state (``s``); on a bare world ``key`` is ``s`` and no
+  belief code runs (measured: no loss on the bare maze);
 - `evaluate` runs Monte-Carlo episodes of `predict` (`_decide` with ``explore=False``);
 - every function is compiled with ``_nrt=False``: no reference counting in the loop (it was a
   third of the run time), so nothing here allocates; the caller passes the scratch arrays.
@@ -51,62 +56,224 @@ counters of `TabularTeam.learn`:
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
+from cql_agents.replay import MASK as WEYL_MASK
+from cql_agents.replay import WEYL
+
 # algorithms (the learner classes of cql_agents.learners)
 CQL, JOINT_ACTION_Q, CENTRAL_Q, INDEPENDENT_Q, DISTRIBUTED_Q, HYSTERETIC_Q = range(6)
-
-# fparams
-F_GAMMA, F_EXP_START, F_EXP_SCALE, F_EXP_POWER = 0, 1, 2, 3
-F_TEMP_START, F_TEMP_SCALE, F_TEMP_POWER = 4, 5, 6
-F_OMEGA, F_ALPHA, F_BETA, F_EPS_C, F_EPS_P, F_NOISE = 7, 8, 9, 10, 11, 12
-NUM_FPARAMS = 13
-# iparams
-I_ALGO, I_K, I_M, I_EPS_GLOBAL, I_CONST_ALPHA, I_NEUMAIER, I_HAS_OPTIMAL = 0, 1, 2, 3, 4, 5, 6
-I_MAX_CYCLES, I_STOP_AT_LOG, I_LOG_INTERVAL, I_JOINT = 7, 8, 9, 10
-I_BLOCK, I_ENV_BLOCK, I_SPECULATE, I_REPLAY, I_TIE_VALUE = 11, 12, 13, 14, 15
-I_BELIEF, I_FACTORED, I_SENSOR_BLOCK = 16, 17, 18
-NUM_IPARAMS = 19
-# iparams[I_SPECULATE]: which next states' records to request before the joint action is known
+# Hyper.speculate: which next states' records to request before the joint action is known
 SPECULATE_NONE, SPECULATE_LAST, SPECULATE_ALL = 0, 1, 2
-# env integer state
+# Env.ints: uniform buffer read / held, joint state, step counter, last collision, just reset
 E_POS, E_LEN, E_STATE, E_CYCLES, E_COLLISION, E_RESET = 0, 1, 2, 3, 4, 5
-# interval counters (acc) and row columns
+# Progress.acc (interval and total counters) and the columns of Progress.irows ...
 A_STEPS, A_DECISIONS, A_COORDINATED, A_OPTIMAL, A_COLLISIONS, A_EPISODES = 0, 1, 2, 3, 4, 5
 A_TOTAL_EPISODES, A_TIMESTEPS = 6, 7
 NUM_ACC = 8
+# ... Progress.facc (interval returns, current episode's, all steps') and Progress.frows's
 G_RETURNS, G_EPISODE_RETURN, G_CUMULATIVE = 0, 1, 2
 NUM_FACC = 3
-# the belief wrapper: its constant tables (`state.BELIEF_TABLES`, the names of
-# `BeliefStateWrapper.filter_tables`, then the model's next states and probabilities) ...
-(
-    T_BLOCKS, T_BLOCK_PTR, T_BLOCK_READING, T_BLOCK_ROW, T_BLOCK_BASE, T_ALLOWED,
-    T_ALLOWED_COUNT, T_LIKELIHOOD, T_NEAR_TERMINAL, T_MARGINALS, T_NEIGHBOURS,
-    T_NEIGHBOUR_COUNT, T_TERMINAL, T_INITIAL_STATES, T_INITIAL_PROBS, T_POSE_STRIDES,
-    T_POSE_COUNTS, T_ACTION_STRIDES, T_ACTION_COUNTS, T_NEXT_STATES, T_NEXT_PROBS,
-) = range(21)  # fmt: skip
-# ... its state and scratch arrays (`state.belief_state`): the sensor's uniform buffer, the
-# integers below, factored values (N, depth) and totals, readings (2, N: current, new), the
-# joint support's states and probabilities, and scratch
-(
-    S_BUFFER, S_INTS, S_VALS, S_SUMS, S_READINGS, S_STATES, S_PROBS, S_POST, S_ROWS,
-    S_DIGITS, S_ENTRY_STATES, S_ENTRY_WEIGHTS, S_SLOT,
-) = range(13)  # fmt: skip
-# ... and its integers: sensor buffer read / held, joint mode, support size, MLS, error flag
+# BeliefState.ints: sensor buffer read / held, joint mode, support size, MLS, error flag
 B_POS, B_LEN, B_JOINT, B_COUNT, B_MLS, B_ERROR = 0, 1, 2, 3, 4, 5
 NUM_BINTS = 6
 # bits of an outcome's flags (see state.env_tables)
 F_COLLISION, F_TERMINAL = 1, 2
-WEYL, WEYL_MASK = 2654435769, (1 << 32) - 1  # cql_agents.replay's slot sequence
 PREFETCH_LINES = 8  # at most this many cache lines of one table a step
-# rows of the schedule tables: value at visit count n, computed by Python (see state.py)
+# rows of Hyper.schedules: value at visit count n, computed by Python (see state.py)
 S_EXPLORE, S_TEMPERATURE, S_STEP, S_EPSILON = 0, 1, 2, 3
 
 
+# ---------------------------------------------------------------------- the kernel's arguments
+class Hyper(NamedTuple):
+    """The learners' hyperparameters (`state.hyperparameters`) and schedule tables."""
+
+    algo: int  # CQL, ..., HYSTERETIC_Q: the learner class
+    gamma: float
+    explore_start: float  # PowerDecay of the exploration probability
+    explore_scale: float
+    explore_power: float
+    temperature_start: float  # PowerDecay of the Boltzmann temperature
+    temperature_scale: float
+    temperature_power: float
+    omega: float  # StepSize: n ** -omega, or `alpha` when `constant_step`
+    constant_step: bool
+    alpha: float
+    beta: float  # HystereticQ's step of negative updates
+    epsilon_global: bool  # CQL's Epsilon: c * n ** -p, n the global or the state's minimum
+    epsilon_c: float
+    epsilon_p: float
+    k: int  # CQL's sample size and history length (1 for the baselines)
+    m: int
+    tie_value: bool  # CQL's tie_break == "value"
+    replay: int  # replayed transitions per update (0: none)
+    neumaier: bool  # Python's sum is Neumaier-compensated (3.12+)
+    speculate: int  # SPECULATE_*
+    schedules: np.ndarray  # (4, n) float64: the S_* schedules at visit counts 0..n-1
+
+
+class Outcomes(NamedTuple):
+    """Outcome records (`state.env_tables`) viewed as four arrays, per row ``s * J + a``
+    (the head: its first outcome) or per (row, outcome)."""
+
+    cdf: np.ndarray
+    next_state: np.ndarray
+    reward: np.ndarray  # index into EnvTables.rewards
+    flags: np.ndarray  # F_COLLISION | F_TERMINAL
+
+
+class EnvTables(NamedTuple):
+    """The model as `TeamNavEnv.step` and `reset` read it (`state.env_tables`)."""
+
+    head: Outcomes
+    outcomes: Outcomes
+    rewards: np.ndarray  # the distinct rewards, sorted
+    initial: np.ndarray  # the cdf of the initial state
+
+
+class Env(NamedTuple):
+    """The world: its model's tables, its simulator state and settings."""
+
+    tables: EnvTables
+    rng: np.random.Generator
+    buf: np.ndarray  # the uniform buffer (`TeamNavEnv._uniform`)
+    ints: np.ndarray  # int64, E_*
+    block: int  # the buffer's refill size
+    max_cycles: int
+    num_joint: int  # joint actions
+
+
+class BeliefTables(NamedTuple):
+    """`BeliefStateWrapper.filter_tables()` (these names) and the model's next states and
+    probabilities, which the joint filter predicts through (`state.belief_tables`)."""
+
+    blocks: np.ndarray
+    block_ptr: np.ndarray
+    block_reading: np.ndarray
+    block_row: np.ndarray
+    block_base: np.ndarray
+    allowed: np.ndarray
+    allowed_count: np.ndarray
+    likelihood: np.ndarray
+    near_terminal: np.ndarray
+    marginals: np.ndarray
+    neighbours: np.ndarray
+    neighbour_count: np.ndarray
+    terminal: np.ndarray
+    initial_states: np.ndarray
+    initial_probs: np.ndarray
+    pose_strides: np.ndarray
+    pose_counts: np.ndarray
+    action_strides: np.ndarray
+    action_counts: np.ndarray
+    next_states: np.ndarray
+    next_probs: np.ndarray
+
+
+class BeliefState(NamedTuple):
+    """The wrapper's `get_sim_state()` and the filter's scratch (`state.belief_state`)."""
+
+    buffer: np.ndarray  # the sensor's uniforms
+    ints: np.ndarray  # int64, B_*
+    vals: np.ndarray  # the factored belief (robot, depth) and its totals
+    sums: np.ndarray
+    readings: np.ndarray  # (2, robot): current, new
+    states: np.ndarray  # the joint support and its probabilities
+    probs: np.ndarray
+    post: np.ndarray  # scratch
+    rows: np.ndarray
+    digits: np.ndarray
+    entry_states: np.ndarray
+    entry_weights: np.ndarray
+    slot: np.ndarray
+
+
+class Belief(NamedTuple):
+    """The belief wrapper's sensor and filter (`state.belief_arrays`; stubs when not `on`)."""
+
+    on: bool
+    factored: bool  # the filter starts factored
+    noise: float
+    block: int  # the sensor buffer's refill size
+    tables: BeliefTables
+    rng: np.random.Generator
+    state: BeliefState
+
+
+class Streams(NamedTuple):
+    """The robots' random streams (`state.stream_arrays`): Generators and unread draws."""
+
+    rngs: tuple  # one np.random.Generator a robot
+    buf: np.ndarray  # robot r's draws buf[r, pos[r, 0]:pos[r, 1]], room for a refill
+    pos: np.ndarray
+    block: int  # `UniformStream`'s refill size
+
+
+class Ring(NamedTuple):
+    """The replay rings, ``[robot, slot]`` (`cql_agents.replay.COLUMNS`)."""
+
+    s: np.ndarray
+    joint: np.ndarray
+    reward: np.ndarray
+    s2: np.ndarray
+    terminated: np.ndarray
+
+
+class Learners(NamedTuple):
+    """The learners' tables (`state.pack`): per-state records and per-robot arrays."""
+
+    q: np.ndarray  # [s, r, a]
+    n_sa: np.ndarray  # [s, r, a]
+    n_s: np.ndarray  # [s, r]
+    hist: np.ndarray  # [s, r, 2 + m]: CQL's history rings
+    policy: np.ndarray  # [s, r]: DistributedQ's policy (-1: none yet)
+    gmin: np.ndarray  # [r] = (global minimum of n_sa, entries at it): CQL's global epsilon
+    explored: np.ndarray  # [r]: the last decision explored
+    ring: Ring
+    counters: np.ndarray  # [r] = (added, replayed)
+
+
+class Layout(NamedTuple):
+    """How the robots' columns map joint actions (`TabularLearner.own`, `rest`, ...)."""
+
+    own: np.ndarray  # [r, a]: robot r's own action in joint action a
+    rest: np.ndarray  # [r, a]: the others' part of a
+    stride: np.ndarray  # [r]: robot r's stride in the joint action
+    num_own: np.ndarray  # [r]: its own actions
+    width: np.ndarray  # [r]: its table's columns
+    team_strides: np.ndarray  # [r]: the team's joint action = sum of actions[r] * strides[r]
+
+
+class Progress(NamedTuple):
+    """`TabularTeam.learn`'s counters and the rows logged at every `log_interval` steps."""
+
+    acc: np.ndarray  # int64, A_*
+    facc: np.ndarray  # float64, G_*
+    irows: np.ndarray  # [row, A_*]
+    frows: np.ndarray  # [row, G_*]
+    optimal: np.ndarray  # [s, joint]: the optimal-action mask
+    has_optimal: bool
+    log_interval: int
+    stop_at_log: bool  # end the call at a logged row (the caller runs its callback)
+
+
+class Scratch(NamedTuple):
+    """Scratch arrays (`state.scratch`; the kernel cannot allocate)."""
+
+    vals: np.ndarray
+    weights: np.ndarray
+    best: np.ndarray
+    positions: np.ndarray
+    sample: np.ndarray
+    actions: np.ndarray  # [r]: the robots' chosen actions
+
+
+# ---------------------------------------------------------------------- helpers
 @intrinsic
 def _prefetch(typingctx, array, offset):
     """Ask for the cache line holding byte `offset` of `array`'s data (``prefetcht0``: a hint,
@@ -139,48 +306,41 @@ def _prefetch_range(array, start, size):
 
 
 @njit(cache=True, _nrt=False)
-def _take(r, sbuf, spos):
-    """The next buffered draw of robot r's stream, or -1.0 when the buffer is used up.
-
-    Helpers never touch a Generator: they return -1 when a draw is missing, and `run` refills
-    the buffer exactly then, at the draw where `UniformStream` would, and repeats the decision
-    from its start (decisions only read the tables, so the repeat reads the same draws).
-    """
-    i = spos[r, 0]
-    if i == spos[r, 1]:
-        return -1.0
-    spos[r, 0] = i + 1
-    return sbuf[r, i]
+def _prefetch_record(q, s):
+    """Prefetch state `s`'s record (every robot's row)."""
+    width_bytes = q.strides[0]
+    _prefetch_range(q, np.int64(s) * width_bytes, width_bytes)
 
 
 @njit(cache=True, _nrt=False)
-def _env_uniform(env_rng, env_buf, ienv, env_block):
-    """`TeamNavEnv._uniform`: the next buffered draw, refilled with ``env_rng.random(env_block)``
-    (one draw at a time, the same values) when the buffer is used up."""
-    i = ienv[E_POS]
-    if i == ienv[E_LEN]:
-        for j in range(env_block):
-            env_buf[j] = env_rng.random()
-        ienv[E_LEN] = env_block
-        i = 0
-    ienv[E_POS] = i + 1
-    return env_buf[i]
+def _take(r, buf, pos):
+    """The next buffered draw of robot r's stream, or -1.0 when the buffer is used up.
+
+    Helpers never touch a Generator: they return -1 when a draw is missing, and the caller
+    refills the buffer exactly then (`_refill`), at the draw where `UniformStream` would, and
+    repeats the decision from its start (decisions only read the tables, so the repeat reads
+    the same draws).
+    """
+    i = pos[r, 0]
+    if i == pos[r, 1]:
+        return -1.0
+    pos[r, 0] = i + 1
+    return buf[r, i]
 
 
-@njit(cache=True, _nrt=False, inline="always")
-def _env_step(s, joint, num_joint, head, outcomes, rewards, env_rng, env_buf, ienv, env_block):
-    """`TeamNavEnv.step`'s outcome of `joint` in `s`: (next state, flags, reward)."""
-    head_cdf, head_next, head_reward, head_flags = head
-    row = s * num_joint + joint
-    u = _env_uniform(env_rng, env_buf, ienv, env_block)
-    if u < head_cdf[row]:  # the first outcome (the likeliest on the topo_nav worlds)
-        return np.int64(head_next[row]), head_flags[row], rewards[head_reward[row]]
-    # bisect_right: the first outcome whose cdf exceeds u (the last kept one's is 1.0)
-    cdf, nxt, ridx, flags = outcomes
-    o = 1
-    while cdf[row, o] <= u:
-        o += 1
-    return np.int64(nxt[row, o]), flags[row, o], rewards[ridx[row, o]]
+@njit(cache=True, _nrt=False)
+def _refill(r, streams, saved):
+    """Robot r's stream ran dry at a draw: keep the draws read since `saved` (the decision
+    restarts there) and append the next block, as `UniformStream` refills at that very draw."""
+    buf, pos, block, rng = streams.buf, streams.pos, streams.block, streams.rngs[r]
+    keep = pos[r, 1] - saved
+    for j in range(keep):
+        buf[r, j] = buf[r, saved + j]
+    for j in range(keep, keep + block):  # rng.random(block), one draw at a time
+        buf[r, j] = rng.random()
+    pos[r, 0] = 0
+    pos[r, 1] = keep + block
+    return 0
 
 
 @njit(cache=True, _nrt=False)
@@ -217,18 +377,89 @@ def _python_sum(values, n, neumaier):
     return total
 
 
+# ---------------------------------------------------------------------- the env
+@njit(cache=True, _nrt=False, inline="always")
+def _env_uniform(env):
+    """`TeamNavEnv._uniform`: the next buffered draw, refilled with ``env.rng.random(block)``
+    (one draw at a time, the same values) when the buffer is used up."""
+    buf, ints = env.buf, env.ints
+    i = ints[E_POS]
+    if i == ints[E_LEN]:
+        for j in range(env.block):
+            buf[j] = env.rng.random()
+        ints[E_LEN] = env.block
+        i = 0
+    ints[E_POS] = i + 1
+    return buf[i]
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _env_step(s, joint, env):
+    """`TeamNavEnv.step`'s outcome of `joint` in `s`: (next state, flags, reward)."""
+    head, rewards = env.tables.head, env.tables.rewards
+    row = s * env.num_joint + joint
+    u = _env_uniform(env)
+    if u < head.cdf[row]:  # the first outcome (the likeliest on the topo_nav worlds)
+        return np.int64(head.next_state[row]), head.flags[row], rewards[head.reward[row]]
+    # bisect_right: the first outcome whose cdf exceeds u (the last kept one's is 1.0)
+    outcomes = env.tables.outcomes
+    o = 1
+    while outcomes.cdf[row, o] <= u:
+        o += 1
+    return (
+        np.int64(outcomes.next_state[row, o]),
+        outcomes.flags[row, o],
+        rewards[outcomes.reward[row, o]],
+    )
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _env_advance(s, joint, env, belief):
+    """`TeamNavEnv.step` of `joint` in `s`, then the belief wrapper's sensing and filtering:
+    ``(s2, key2, collision, terminated, reward, ok)``, ``key2`` the learners' next state (the
+    filter's most likely state with a belief, else `s2`). ``ok`` is False after a filter
+    error, and the env's integer state is then left as it was."""
+    s2, flags, reward = _env_step(s, joint, env)
+    collision = (flags & F_COLLISION) != 0
+    terminated = (flags & F_TERMINAL) != 0
+    key2 = s2
+    if belief.on:
+        _belief_step(s2, joint, terminated, belief)
+        if belief.state.ints[B_ERROR] != 0:
+            return s2, key2, collision, terminated, reward, False
+        key2 = belief.state.ints[B_MLS]
+    ints = env.ints
+    ints[E_STATE] = s2
+    ints[E_CYCLES] += 1
+    ints[E_COLLISION] = 1 if collision else 0
+    ints[E_RESET] = 0
+    return s2, key2, collision, terminated, reward, True
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _env_reset(env, belief):
+    """`TeamNavEnv.reset` (no seed) and the belief wrapper's reset after it (which may set the
+    filter's error flag)."""
+    s = _bisect_right(env.tables.initial, _env_uniform(env))
+    ints = env.ints
+    ints[E_STATE], ints[E_CYCLES], ints[E_COLLISION], ints[E_RESET] = s, 0, 0, 1
+    if belief.on:
+        _belief_reset(s, belief)
+
+
+# ---------------------------------------------------------------------- the learners' decisions
 @njit(cache=True, _nrt=False)
-def _own_values(q, r, s, algo, own, num_own, width, vals):
+def _own_values(r, s, algo, q, layout, vals):
     """`TabularLearner.own_values` into vals[:num_own[r]]."""
-    n = num_own[r]
+    n, width, own = layout.num_own[r], layout.width[r], layout.own
     if algo == CQL or algo == JOINT_ACTION_Q:  # noqa: SIM109
-        if width[r] == n:
+        if width == n:
             for b in range(n):
                 vals[b] = q[s, r, b]
         else:  # max over each own action's group, in joint order (finite values)
             for b in range(n):
                 vals[b] = -np.inf
-            for a in range(width[r]):
+            for a in range(width):
                 b = own[r, a]
                 if q[s, r, a] > vals[b]:
                     vals[b] = q[s, r, a]
@@ -239,7 +470,7 @@ def _own_values(q, r, s, algo, own, num_own, width, vals):
 
 
 @njit(cache=True, _nrt=False)
-def _greedy(vals, n, r, sbuf, spos, best):
+def _greedy(vals, n, r, buf, pos, best):
     """`TabularLearner._greedy` over all n actions."""
     top = vals[0]
     for b in range(1, n):
@@ -252,12 +483,12 @@ def _greedy(vals, n, r, sbuf, spos, best):
             count += 1
     if count == 1:
         return best[0]
-    u = _take(r, sbuf, spos)
+    u = _take(r, buf, pos)
     return -1 if u < 0.0 else best[int(u * count)]
 
 
 @njit(cache=True, _nrt=False)
-def _boltzmann(vals, n, tau, neumaier, r, sbuf, spos, weights):
+def _boltzmann(vals, n, tau, neumaier, r, buf, pos, weights):
     """`TabularLearner._boltzmann` over all n actions."""
     top = vals[0]
     for b in range(1, n):
@@ -268,7 +499,7 @@ def _boltzmann(vals, n, tau, neumaier, r, sbuf, spos, weights):
             weights[b] = math.exp((vals[b] - top) / tau)
         else:
             weights[b] = 1.0 if vals[b] == top else 0.0
-    u = _take(r, sbuf, spos)
+    u = _take(r, buf, pos)
     if u < 0.0:
         return -1
     target = u * _python_sum(weights, n, neumaier)
@@ -279,14 +510,34 @@ def _boltzmann(vals, n, tau, neumaier, r, sbuf, spos, weights):
     return n - 1
 
 
+@njit(cache=True, _nrt=False)
+def _greedy_row(q, r, s, n, buf, pos, best):
+    """`JointActionQLearner._exploit`'s arg-max over the whole joint row (no mask)."""
+    top = q[s, r, 0]
+    for a in range(1, n):
+        if q[s, r, a] > top:
+            top = q[s, r, a]
+    count = 0
+    for a in range(n):
+        if q[s, r, a] == top:
+            best[count] = a
+            count += 1
+    if count == 1:
+        return best[0]
+    u = _take(r, buf, pos)
+    return -1 if u < 0.0 else best[int(u * count)]
+
+
 @njit(cache=True, _nrt=False, inline="always")
-def _biased_play(
-    q, r, s, eps, hist, k, m, own, rest, stride, n_own, width, by_value,
-    sbuf, spos, positions, sample, best, respond,
-):  # fmt: skip
+def _biased_play(r, s, eps, respond, hyper, learners, layout, streams, scratch):
     """`cql_agents.bap.biased_play` on robot r's row and history of state s (``respond=False``:
     `predict`'s decision, the row's best joint action when the sample holds no eps-optimal
     one)."""
+    q, hist, k, m = learners.q, learners.hist, hyper.k, hyper.m
+    own, rest, stride = layout.own, layout.rest, layout.stride[r]
+    n_own, width = layout.num_own[r], layout.width[r]
+    buf, pos = streams.buf, streams.pos
+    positions, sample, best = scratch.positions, scratch.sample, scratch.best
     top = q[s, r, 0]
     for a in range(1, width):
         if q[s, r, a] > top:
@@ -296,7 +547,7 @@ def _biased_play(
     for i in range(length):
         positions[i] = i
     for i in range(k):
-        u = _take(r, sbuf, spos)
+        u = _take(r, buf, pos)
         if u < 0.0:
             return -1
         j = i + int(u * (length - i))
@@ -337,7 +588,7 @@ def _biased_play(
         if score == top_score:
             best[count] = b
             count += 1
-    if by_value and count > 1:  # ties: the own actions of the row's best joint action
+    if hyper.tie_value and count > 1:  # ties: the own actions of the row's best joint action
         top_value, kept = -math.inf, 0
         for i in range(count):
             value = -math.inf
@@ -352,16 +603,116 @@ def _biased_play(
         count = kept
     if count == 1:
         return best[0]
-    u = _take(r, sbuf, spos)
+    u = _take(r, buf, pos)
     return -1 if u < 0.0 else best[int(u * count)]
 
 
 @njit(cache=True, _nrt=False, inline="always")
-def _learn(
-    q, n_sa, r, s, c, reward, s2, terminated, width, gamma, const_alpha, alpha, omega,
-    hysteretic, beta, sched,
-):  # fmt: skip
-    """`TabularLearner._learn`: eq. 5 on column c at the step size of its current count."""
+def _decide(r, s, explore, hyper, learners, layout, streams, scratch):
+    """`TabularLearner.act(s, None, explore)`: (own action or -1 if out of draws, explored).
+
+    ``explore=False`` is `predict`'s decision: no exploration draw, and CQL's states with too
+    little history play greedily instead of exploring.
+    """
+    algo, sched = hyper.algo, hyper.schedules
+    q, n_sa, policy, width = learners.q, learners.n_sa, learners.policy, layout.width
+    buf, pos, vals, best = streams.buf, streams.pos, scratch.vals, scratch.best
+    visits = learners.n_s[s, r]
+    boltz = False
+    if explore:
+        u = _take(r, buf, pos)
+        if u < 0.0:
+            return -1, False
+        if visits < sched.shape[1]:
+            boltz = u < sched[S_EXPLORE, visits]
+        else:
+            power, scale = hyper.explore_power, hyper.explore_scale
+            boltz = u < hyper.explore_start * (1.0 + visits / scale) ** -power
+    if not boltz:
+        if algo == CQL:
+            if learners.hist[s, r, 1] < hyper.k:
+                if not explore:  # `CoordinatedQLearner._exploit` when predicting
+                    n = _own_values(r, s, algo, q, layout, vals)
+                    return _greedy(vals, n, r, buf, pos, best), False
+                boltz = True
+            else:
+                if hyper.epsilon_global:
+                    visits_min = learners.gmin[r, 0]
+                else:
+                    visits_min = n_sa[s, r, 0]
+                    for a in range(1, width[r]):
+                        if n_sa[s, r, a] < visits_min:
+                            visits_min = n_sa[s, r, a]
+                if visits_min < sched.shape[1]:
+                    eps = sched[S_EPSILON, visits_min]
+                else:
+                    eps = hyper.epsilon_c * max(visits_min, 1) ** -hyper.epsilon_p
+                action = _biased_play(r, s, eps, explore, hyper, learners, layout, streams, scratch)
+                return action, False
+        elif algo == JOINT_ACTION_Q:
+            choice = _greedy_row(q, r, s, width[r], buf, pos, best)
+            return (-1 if choice < 0 else layout.own[r, choice]), False
+        elif algo == DISTRIBUTED_Q and policy[s, r] >= 0:
+            return policy[s, r], False
+        else:
+            n = _own_values(r, s, algo, q, layout, vals)
+            return _greedy(vals, n, r, buf, pos, best), False
+    n = _own_values(r, s, algo, q, layout, vals)
+    if visits < sched.shape[1]:
+        tau = sched[S_TEMPERATURE, visits]
+    else:
+        power, scale = hyper.temperature_power, hyper.temperature_scale
+        tau = hyper.temperature_start * (1.0 + visits / scale) ** -power
+    return _boltzmann(vals, n, tau, hyper.neumaier, r, buf, pos, scratch.weights), True
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _decide_team(s, key, explore, speculate, hyper, env, learners, layout, streams, scratch):
+    """Every robot's `_decide` at learner state `key` (env state `s`), refilling a robot's
+    stream when it runs dry, into ``scratch.actions`` and ``learners.explored``: the joint
+    action. `speculate` (SPECULATE_*): which likely next states' records to request early."""
+    q, actions, strides = learners.q, scratch.actions, layout.team_strides
+    head_next, num_joint = env.tables.head.next_state, env.num_joint
+    num_robots = q.shape[1]
+    if speculate == SPECULATE_ALL:  # the likely next state of every joint action
+        for j in range(num_joint):
+            _prefetch_record(q, head_next[s * num_joint + j])
+    for r in range(num_robots):
+        saved = streams.pos[r, 0]
+        while True:
+            action, explored = _decide(r, key, explore, hyper, learners, layout, streams, scratch)
+            if action >= 0:
+                break
+            saved = _refill(r, streams, saved)
+        actions[r] = action
+        learners.explored[r] = explored
+        if speculate == SPECULATE_LAST and r == num_robots - 2:
+            # all but the last robot have chosen: the likely next state of each joint action
+            # still possible, requested while the last robot decides
+            partial = s * num_joint
+            for x in range(r + 1):
+                partial += actions[x] * strides[x]
+            for b in range(layout.num_own[r + 1]):
+                _prefetch_record(q, head_next[partial + b * strides[r + 1]])
+    if hyper.algo == CENTRAL_Q:
+        return actions[0]
+    joint = 0
+    for r in range(num_robots):
+        joint += actions[r] * strides[r]
+    return joint
+
+
+# ---------------------------------------------------------------------- the learners' updates
+@njit(cache=True, _nrt=False, inline="always")
+def _joint_table(algo):
+    """The learner's table has a column per joint action (`TabularLearner.column`)."""
+    return algo == CQL or algo == JOINT_ACTION_Q or algo == CENTRAL_Q  # noqa: SIM109
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _learn(hyper, q, n_sa, r, s, c, reward, s2, terminated, width):
+    """`TabularLearner._learn`: eq. 5 on column c at the step size of its current count
+    (`HystereticQLearner._rate`: `beta` when the update is negative)."""
     if terminated:
         target = reward
     else:
@@ -369,16 +720,17 @@ def _learn(
         for a in range(1, width):
             if q[s2, r, a] > best:
                 best = q[s2, r, a]
-        target = reward + gamma * best
+        target = reward + hyper.gamma * best
     delta = target - q[s, r, c]
-    if hysteretic and not delta >= 0:
-        rate = beta
-    elif const_alpha:
-        rate = alpha
+    sched = hyper.schedules
+    if hyper.algo == HYSTERETIC_Q and not delta >= 0:
+        rate = hyper.beta
+    elif hyper.constant_step:
+        rate = hyper.alpha
     elif n_sa[s, r, c] < sched.shape[1]:
         rate = sched[S_STEP, n_sa[s, r, c]]
     else:
-        rate = n_sa[s, r, c] ** -omega
+        rate = n_sa[s, r, c] ** -hyper.omega
     q[s, r, c] += rate * delta
 
 
@@ -390,14 +742,14 @@ def _weyl_slot(d, size):
     return np.int64((h * size) >> np.uint64(32))
 
 
-@njit(cache=True, _nrt=False)
-def _replay(
-    q, n_sa, r, s, joint, reward, s2, terminated, replay, buffers, counters, own, width,
-    joint_table, gamma, const_alpha, alpha, omega, hysteretic, beta, sched,
-):  # fmt: skip
+@njit(cache=True, _nrt=False, inline="always")
+def _replay(r, s, joint, reward, s2, terminated, hyper, learners, layout):
     """`TabularLearner._replay` (`cql_agents.replay`): keep the transition in robot r's ring,
     then eq. 5 on the next `replay` slots of the Weyl sequence."""
-    b_s, b_joint, b_reward, b_s2, b_term = buffers
+    q, n_sa, ring, counters = learners.q, learners.n_sa, learners.ring, learners.counters
+    own, width, replay = layout.own, layout.width[r], hyper.replay
+    joint_table = _joint_table(hyper.algo)
+    b_s, b_joint, b_reward, b_s2, b_term = ring
     capacity = b_s.shape[1]
     added, draws = counters[r, 0], counters[r, 1]
     slot = added % capacity
@@ -409,19 +761,15 @@ def _replay(
         i = _weyl_slot(d, size)
         x, a = np.int64(b_s[r, i]), np.int64(b_joint[r, i])
         c = a if joint_table else own[r, a]
-        _learn(
-            q, n_sa, r, x, c, b_reward[r, i], np.int64(b_s2[r, i]), b_term[r, i], width,
-            gamma, const_alpha, alpha, omega, hysteretic, beta, sched,
-        )  # fmt: skip
+        _learn(hyper, q, n_sa, r, x, c, b_reward[r, i], np.int64(b_s2[r, i]), b_term[r, i], width)
     counters[r, 1] = draws + replay
     # hints for the next two steps (the ring may hold one and two more by then): the records
     # of the next step's replayed states, and the ring entries of the step after
-    width_bytes = q.strides[0]
     size = np.uint64(min(added + 2, capacity))
     for d in range(draws + replay, draws + 2 * replay):
         i = _weyl_slot(d, size)
-        _prefetch_range(q, np.int64(b_s[r, i]) * width_bytes, width_bytes)
-        _prefetch_range(q, np.int64(b_s2[r, i]) * width_bytes, width_bytes)
+        _prefetch_record(q, b_s[r, i])
+        _prefetch_record(q, b_s2[r, i])
     size = np.uint64(min(added + 3, capacity))
     for d in range(draws + 2 * replay, draws + 3 * replay):
         at = r * capacity + _weyl_slot(d, size)
@@ -432,113 +780,104 @@ def _replay(
         _prefetch(b_term, at * b_term.itemsize)
 
 
-@njit(cache=True, _nrt=False)
-def _greedy_row(q, r, s, n, sbuf, spos, best):
-    """`JointActionQLearner._exploit`'s arg-max over the whole joint row (no mask)."""
-    top = q[s, r, 0]
-    for a in range(1, n):
-        if q[s, r, a] > top:
-            top = q[s, r, a]
-    count = 0
-    for a in range(n):
-        if q[s, r, a] == top:
-            best[count] = a
-            count += 1
-    if count == 1:
-        return best[0]
-    u = _take(r, sbuf, spos)
-    return -1 if u < 0.0 else best[int(u * count)]
+@njit(cache=True, _nrt=False, inline="always")
+def _global_min_observe(r, s, c, n_sa, gmin, width):
+    """`CoordinatedQLearner.observe`'s global minimum count (``gmin[r] = [minimum, entries at
+    it]``), before ``n_sa[s, r, c]`` grows: when its last entry leaves the minimum, rescan."""
+    if n_sa[s, r, c] != gmin[r, 0]:
+        return
+    gmin[r, 1] -= 1
+    if gmin[r, 1] == 0:
+        n_sa[s, r, c] += 1
+        low, count = n_sa[0, r, 0], 0
+        for x in range(n_sa.shape[0]):
+            for a in range(width):
+                v = n_sa[x, r, a]
+                if v < low:
+                    low, count = v, 1
+                elif v == low:
+                    count += 1
+        n_sa[s, r, c] -= 1
+        gmin[r, 0], gmin[r, 1] = low, count
 
 
 @njit(cache=True, _nrt=False, inline="always")
-def _decide(
-    fparams, iparams, sched, r, s, q, n_sa, n_s, hist, policy, gmin, own, rest, stride,
-    num_own, width, sbuf, spos, vals, weights, positions, sample, best, explore,
-):  # fmt: skip
-    """`TabularLearner.act(s, None, explore)`: (own action or -1 if out of draws, explored).
-
-    ``explore=False`` is `predict`'s decision: no exploration draw, and CQL's states with too
-    little history play greedily instead of exploring.
-    (At most 30 arguments: CPython passes longer calls as ``*args``, which numba cannot inline.)
-    """
-    algo, k, m = iparams[I_ALGO], iparams[I_K], iparams[I_M]
-    eps_global, neumaier = iparams[I_EPS_GLOBAL] != 0, iparams[I_NEUMAIER] != 0
-    exp_start, exp_scale, exp_power = (
-        fparams[F_EXP_START],
-        fparams[F_EXP_SCALE],
-        fparams[F_EXP_POWER],
-    )
-    t_start, t_scale, t_power = fparams[F_TEMP_START], fparams[F_TEMP_SCALE], fparams[F_TEMP_POWER]
-    eps_c, eps_p = fparams[F_EPS_C], fparams[F_EPS_P]
-    visits = n_s[s, r]
-    boltz = False
-    if explore:
-        u = _take(r, sbuf, spos)
-        if u < 0.0:
-            return -1, False
-        if visits < sched.shape[1]:
-            boltz = u < sched[S_EXPLORE, visits]
-        else:
-            boltz = u < exp_start * (1.0 + visits / exp_scale) ** -exp_power
-    if not boltz:
-        if algo == CQL:
-            if hist[s, r, 1] < k:
-                if not explore:  # `CoordinatedQLearner._exploit` when predicting
-                    n = _own_values(q, r, s, algo, own, num_own, width, vals)
-                    return _greedy(vals, n, r, sbuf, spos, best), False
-                boltz = True
-            else:
-                if eps_global:
-                    visits_min = gmin[r, 0]
-                else:
-                    visits_min = n_sa[s, r, 0]
-                    for a in range(1, width[r]):
-                        if n_sa[s, r, a] < visits_min:
-                            visits_min = n_sa[s, r, a]
-                if visits_min < sched.shape[1]:
-                    eps = sched[S_EPSILON, visits_min]
-                else:
-                    eps = eps_c * max(visits_min, 1) ** -eps_p
-                action = _biased_play(
-                    q, r, s, eps, hist, k, m, own, rest, stride[r], num_own[r],
-                    width[r], iparams[I_TIE_VALUE] != 0, sbuf, spos, positions, sample, best,
-                    explore,
-                )  # fmt: skip
-                return action, False
-        elif algo == JOINT_ACTION_Q:
-            choice = _greedy_row(q, r, s, width[r], sbuf, spos, best)
-            return (-1 if choice < 0 else own[r, choice]), False
-        elif algo == DISTRIBUTED_Q and policy[s, r] >= 0:
-            return policy[s, r], False
-        else:
-            n = _own_values(q, r, s, algo, own, num_own, width, vals)
-            return _greedy(vals, n, r, sbuf, spos, best), False
-    n = _own_values(q, r, s, algo, own, num_own, width, vals)
-    if visits < sched.shape[1]:
-        tau = sched[S_TEMPERATURE, visits]
+def _append_history(r, s, joint, hist, m):
+    """`CoordinatedQLearner.observe`'s ``history[s].append(joint)`` on robot r's ring."""
+    start, length = np.int64(hist[s, r, 0]), np.int64(hist[s, r, 1])
+    if length < m:
+        at = start + length
+        hist[s, r, 2 + (at - m if at >= m else at)] = joint
+        hist[s, r, 1] = length + 1
     else:
-        tau = t_start * (1.0 + visits / t_scale) ** -t_power
-    return _boltzmann(vals, n, tau, neumaier, r, sbuf, spos, weights), True
+        hist[s, r, 2 + start] = joint
+        hist[s, r, 0] = start + 1 if start + 1 < m else 0
 
 
-@njit(cache=True, _nrt=False)
-def _refill(r, rng, sbuf, spos, saved, block):
-    """Robot r's stream ran dry at a draw: keep the draws read since `saved` (the decision
-    restarts there) and append the next block, as `UniformStream` refills at that very draw."""
-    keep = spos[r, 1] - saved
-    for j in range(keep):
-        sbuf[r, j] = sbuf[r, saved + j]
-    for j in range(keep, keep + block):  # rng.random(block), one draw at a time
-        sbuf[r, j] = rng.random()
-    spos[r, 0] = 0
-    spos[r, 1] = keep + block
-    return 0
+@njit(cache=True, _nrt=False, inline="always")
+def _distributed_observe(r, s, c, reward, s2, terminated, width, hyper, learners, streams, scratch):
+    """`DistributedQLearner.observe`: the optimistic max update of column c, then a new greedy
+    policy entry when the row's maximum grew (or none was set yet)."""
+    q, policy, vals = learners.q, learners.policy, scratch.vals
+    learners.n_sa[s, r, c] += 1
+    learners.n_s[s, r] += 1
+    before = q[s, r, 0]
+    for a in range(1, width):
+        if q[s, r, a] > before:
+            before = q[s, r, a]
+    if terminated:
+        target = reward
+    else:
+        top = q[s2, r, 0]
+        for a in range(1, width):
+            if q[s2, r, a] > top:
+                top = q[s2, r, a]
+        target = reward + hyper.gamma * top
+    if target > q[s, r, c]:
+        q[s, r, c] = target
+    after = q[s, r, 0]
+    for a in range(1, width):
+        if q[s, r, a] > after:
+            after = q[s, r, a]
+    if after > before or policy[s, r] < 0:
+        for a in range(width):
+            vals[a] = q[s, r, a]
+        saved = streams.pos[r, 0]
+        while True:
+            choice = _greedy(vals, width, r, streams.buf, streams.pos, scratch.best)
+            if choice >= 0:
+                break
+            saved = _refill(r, streams, saved)
+        policy[s, r] = choice
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _observe(r, s, joint, reward, s2, terminated, hyper, learners, layout, streams, scratch):
+    """`TabularLearner.observe` of robot r (and its subclasses'): the counts, eq. 5, CQL's
+    global minimum and history, replay; DistributedQ's own update."""
+    algo, width = hyper.algo, layout.width[r]
+    c = joint if _joint_table(algo) else layout.own[r, joint]
+    if algo == DISTRIBUTED_Q:  # no replay (`DistributedQConfig`)
+        _distributed_observe(
+            r, s, c, reward, s2, terminated, width, hyper, learners, streams, scratch
+        )
+        return
+    q, n_sa = learners.q, learners.n_sa
+    if algo == CQL and hyper.epsilon_global:
+        _global_min_observe(r, s, c, n_sa, learners.gmin, width)
+    n_sa[s, r, c] += 1
+    learners.n_s[s, r] += 1
+    _learn(hyper, q, n_sa, r, s, c, reward, s2, terminated, width)
+    if algo == CQL:
+        _append_history(r, s, joint, learners.hist, hyper.m)
+    if hyper.replay > 0:
+        _replay(r, s, joint, reward, s2, terminated, hyper, learners, layout)
 
 
 # ---------------------------------------------------------------------- the belief wrapper
 # `BeliefStateWrapper`'s sensor and exact filter (`topo_nav_env.wrappers.belief`), repeated
-# operation for operation. Its constant tables `tab` are the wrapper's `filter_tables()` (in
-# `state.BELIEF_TABLES` order), its state `bel` the arrays of `state.belief_state`.
+# operation for operation, on a `Belief`: its constant tables `tab` (`BeliefTables`, from the
+# wrapper's `filter_tables()`) and its state `bel` (`BeliefState`, from `get_sim_state()`).
 
 
 @njit(cache=True, _nrt=False)
@@ -555,16 +894,17 @@ def _sensor_uniform(rng, buf, ibel, block):
 
 
 @njit(cache=True, _nrt=False)
-def _sense(state, noise, block, tab, rng, bel):
-    """`BeliefStateWrapper._sense` of joint state `state` into ``bel`` readings[1] (one uniform
+def _sense(state, belief):
+    """`BeliefStateWrapper._sense` of joint state `state` into the new readings (one uniform
     per robot in robot order, none without noise)."""
-    neighbours, neighbour_count = tab[T_NEIGHBOURS], tab[T_NEIGHBOUR_COUNT]
-    pose_strides, pose_counts = tab[T_POSE_STRIDES], tab[T_POSE_COUNTS]
-    buf, ibel, readings = bel[S_BUFFER], bel[S_INTS], bel[S_READINGS]
+    tab, bel, noise = belief.tables, belief.state, belief.noise
+    neighbours, neighbour_count = tab.neighbours, tab.neighbour_count
+    pose_strides, pose_counts = tab.pose_strides, tab.pose_counts
+    buf, ibel, readings = bel.buffer, bel.ints, bel.readings
     for k in range(pose_strides.shape[0]):
         pose = (state // pose_strides[k]) % pose_counts[k]
         if noise != 0.0:
-            u = _sensor_uniform(rng, buf, ibel, block)
+            u = _sensor_uniform(belief.rng, buf, ibel, belief.block)
             if u < noise:
                 n = neighbour_count[k, pose]
                 if n > 0:
@@ -575,8 +915,8 @@ def _sense(state, noise, block, tab, rng, bel):
 @njit(cache=True, _nrt=False)
 def _joint_likelihood(state, tab, readings):
     """``O(z | state)``: the robots' likelihoods multiplied in robot order (0 if any is 0)."""
-    allowed, allowed_count, likelihood = tab[T_ALLOWED], tab[T_ALLOWED_COUNT], tab[T_LIKELIHOOD]
-    pose_strides, pose_counts = tab[T_POSE_STRIDES], tab[T_POSE_COUNTS]
+    allowed, allowed_count, likelihood = tab.allowed, tab.allowed_count, tab.likelihood
+    pose_strides, pose_counts = tab.pose_strides, tab.pose_counts
     lik = 0.0
     for k in range(pose_strides.shape[0]):
         pose = (state // pose_strides[k]) % pose_counts[k]
@@ -591,10 +931,10 @@ def _joint_likelihood(state, tab, readings):
 
 
 @njit(cache=True, _nrt=False)
-def _normalise_joint(count, tab, bel):
+def _normalise_joint(count, bel):
     """`_set_joint`'s end: drop zero weights of the (ascending) support, divide by the total
     added in order, the most likely state is the first largest weight."""
-    ibel, jstates, jprobs = bel[S_INTS], bel[S_STATES], bel[S_PROBS]
+    ibel, jstates, jprobs = bel.ints, bel.states, bel.probs
     kept = 0
     for i in range(count):
         if jprobs[i] > 0:
@@ -612,11 +952,11 @@ def _normalise_joint(count, tab, bel):
 
 
 @njit(cache=True, _nrt=False)
-def _merge_joint(m, tab, bel):
-    """`_merge` + `_normalise_joint` of the m weighted entries in ``bel`` (pstates, pw): each
+def _merge_joint(m, bel):
+    """`_merge` + `_normalise_joint` of the m weighted entries in ``bel.entry_*``: each
     state's weights added in entry order (from its first), the states sorted ascending."""
-    ibel, jstates, jprobs = bel[S_INTS], bel[S_STATES], bel[S_PROBS]
-    pstates, pw, slot = bel[S_ENTRY_STATES], bel[S_ENTRY_WEIGHTS], bel[S_SLOT]
+    ibel, jstates, jprobs = bel.ints, bel.states, bel.probs
+    pstates, pw, slot = bel.entry_states, bel.entry_weights, bel.slot
     nonzero = False
     for i in range(m):
         if pw[i] != 0.0:
@@ -644,17 +984,17 @@ def _merge_joint(m, tab, bel):
             jstates[j + 1], jprobs[j + 1] = jstates[j], jprobs[j]
             j -= 1
         jstates[j + 1], jprobs[j + 1] = s, w
-    _normalise_joint(count, tab, bel)
+    _normalise_joint(count, bel)
 
 
 @njit(cache=True, _nrt=False)
 def _joint_step(joint, terminated, tab, bel):
     """`BeliefStateWrapper._joint_step`: predict the sparse belief through the model's rows,
     keep the positive weights agreeing with the termination flag, correct, merge."""
-    terminal, next_states, next_probs = tab[T_TERMINAL], tab[T_NEXT_STATES], tab[T_NEXT_PROBS]
-    ibel, readings = bel[S_INTS], bel[S_READINGS]
-    jstates, jprobs = bel[S_STATES], bel[S_PROBS]
-    pstates, pw = bel[S_ENTRY_STATES], bel[S_ENTRY_WEIGHTS]
+    terminal, next_states, next_probs = tab.terminal, tab.next_states, tab.next_probs
+    ibel, readings = bel.ints, bel.readings
+    jstates, jprobs = bel.states, bel.probs
+    pstates, pw = bel.entry_states, bel.entry_weights
     m = 0
     for i in range(ibel[B_COUNT]):
         src, p = jstates[i], jprobs[i]
@@ -665,18 +1005,18 @@ def _joint_step(joint, terminated, tab, bel):
                 pstates[m] = s2
                 pw[m] = w * _joint_likelihood(s2, tab, readings)
                 m += 1
-    _merge_joint(m, tab, bel)
+    _merge_joint(m, bel)
 
 
 @njit(cache=True, _nrt=False)
 def _finish_factored(terminated, conditioned, tab, bel):
     """`BeliefStateWrapper._finish_factored` on the posterior in ``bel`` (vals, sums, readings
     [0]): the termination conditioning (joint support when it removes mass) and the MLS."""
-    allowed, allowed_count = tab[T_ALLOWED], tab[T_ALLOWED_COUNT]
-    near_terminal, terminal = tab[T_NEAR_TERMINAL], tab[T_TERMINAL]
-    pose_strides = tab[T_POSE_STRIDES]
-    ibel, vals, sums, readings = bel[S_INTS], bel[S_VALS], bel[S_SUMS], bel[S_READINGS]
-    jstates, jprobs, digits = bel[S_STATES], bel[S_PROBS], bel[S_DIGITS]
+    allowed, allowed_count = tab.allowed, tab.allowed_count
+    near_terminal, terminal = tab.near_terminal, tab.terminal
+    pose_strides = tab.pose_strides
+    ibel, vals, sums, readings = bel.ints, bel.vals, bel.sums, bel.readings
+    jstates, jprobs, digits = bel.states, bel.probs, bel.digits
     n, depth = vals.shape
     if conditioned:
         check = terminated
@@ -716,7 +1056,7 @@ def _finish_factored(terminated, conditioned, tab, bel):
                 if not nonzero:
                     ibel[B_ERROR] = 1
                     return
-                _normalise_joint(kept, tab, bel)
+                _normalise_joint(kept, bel)
                 return
     mls = 0
     for k in range(n):
@@ -732,12 +1072,12 @@ def _finish_factored(terminated, conditioned, tab, bel):
 def _factored_step(joint, terminated, tab, bel):
     """`BeliefStateWrapper._factored_step`: each robot's block ``O(r1 | q) P(q | p, a)`` times
     its values, the products added in column order; rescaled when a total is below 1e-30."""
-    blocks, block_ptr, block_row = tab[T_BLOCKS], tab[T_BLOCK_PTR], tab[T_BLOCK_ROW]
-    block_reading, block_base = tab[T_BLOCK_READING], tab[T_BLOCK_BASE]
-    pose_counts = tab[T_POSE_COUNTS]
-    action_strides, action_counts = tab[T_ACTION_STRIDES], tab[T_ACTION_COUNTS]
-    ibel, vals, sums, readings = bel[S_INTS], bel[S_VALS], bel[S_SUMS], bel[S_READINGS]
-    post, rows = bel[S_POST], bel[S_ROWS]
+    blocks, block_ptr, block_row = tab.blocks, tab.block_ptr, tab.block_row
+    block_reading, block_base = tab.block_reading, tab.block_base
+    pose_counts = tab.pose_counts
+    action_strides, action_counts = tab.action_strides, tab.action_counts
+    ibel, vals, sums, readings = bel.ints, bel.vals, bel.sums, bel.readings
+    post, rows = bel.post, bel.rows
     n, depth = vals.shape
     for k in range(n):
         a = (joint // action_strides[k]) % action_counts[k]
@@ -776,29 +1116,31 @@ def _factored_step(joint, terminated, tab, bel):
 
 
 @njit(cache=True, _nrt=False)
-def _belief_step(s2, joint, terminated, noise, block, tab, rng, bel):
+def _belief_step(s2, joint, terminated, belief):
     """`BeliefStateWrapper.step`'s sensing and filtering after the base env reached `s2`."""
-    _sense(s2, noise, block, tab, rng, bel)
-    if bel[S_INTS][B_JOINT] == 0:
+    tab, bel = belief.tables, belief.state
+    _sense(s2, belief)
+    if bel.ints[B_JOINT] == 0:
         _factored_step(joint, terminated, tab, bel)
     else:
-        readings = bel[S_READINGS]
+        readings = bel.readings
         for k in range(readings.shape[1]):
             readings[0, k] = readings[1, k]
         _joint_step(joint, terminated, tab, bel)
 
 
 @njit(cache=True, _nrt=False)
-def _belief_reset(s, noise, block, factored, tab, rng, bel):
+def _belief_reset(s, belief):
     """`BeliefStateWrapper.reset` (no seed, no options) after the base env reset to `s`."""
-    allowed, allowed_count = tab[T_ALLOWED], tab[T_ALLOWED_COUNT]
-    likelihood, marginals = tab[T_LIKELIHOOD], tab[T_MARGINALS]
-    _sense(s, noise, block, tab, rng, bel)
-    ibel, vals, sums, readings = bel[S_INTS], bel[S_VALS], bel[S_SUMS], bel[S_READINGS]
+    tab, bel = belief.tables, belief.state
+    allowed, allowed_count = tab.allowed, tab.allowed_count
+    likelihood, marginals = tab.likelihood, tab.marginals
+    _sense(s, belief)
+    ibel, vals, sums, readings = bel.ints, bel.vals, bel.sums, bel.readings
     n, depth = vals.shape
     for k in range(n):
         readings[0, k] = readings[1, k]
-    if factored:
+    if belief.factored:
         for k in range(n):
             r = readings[0, k]
             for i in range(depth):
@@ -814,197 +1156,66 @@ def _belief_reset(s, noise, block, factored, tab, rng, bel):
             sums[k] = total
         _finish_factored(False, False, tab, bel)
     else:  # `_joint_correct` of the initial distribution
-        initial_states, initial_probs = tab[T_INITIAL_STATES], tab[T_INITIAL_PROBS]
-        pstates, pw = bel[S_ENTRY_STATES], bel[S_ENTRY_WEIGHTS]
+        initial_states, initial_probs = tab.initial_states, tab.initial_probs
+        pstates, pw = bel.entry_states, bel.entry_weights
         m = 0
         for i in range(initial_states.shape[0]):
             if initial_probs[i] > 0:
                 pstates[m] = initial_states[i]
                 pw[m] = initial_probs[i] * _joint_likelihood(initial_states[i], tab, readings)
                 m += 1
-        _merge_joint(m, tab, bel)
+        _merge_joint(m, bel)
 
 
+# ---------------------------------------------------------------------- the loops
 @njit(cache=True, _nrt=False)
-def run(
-    n_steps, fparams, iparams, sched,
-    head, outcomes, rewards, initial_cdf, optimal,
-    env_rng, env_buf, ienv, tab, sensor_rng, bel,
-    rngs, sbuf, spos, explored,
-    q, n_sa, n_s, hist, policy, gmin, buffers, counters,
-    own, rest, stride, num_own, width, team_strides,
-    acc, facc, irows, frows, vals, weights, best, positions, sample, actions,
-):  # fmt: skip
+def run(n_steps, hyper, env, belief, streams, learners, layout, progress, scratch):
     """Up to `n_steps` steps of `TabularTeam.learn`; returns (steps done, rows written).
 
     A row is written whenever the step count reaches a multiple of the logging interval; with
-    ``iparams[I_STOP_AT_LOG]`` the chunk ends there (the caller runs its callback).
+    ``progress.stop_at_log`` the chunk ends there (the caller runs its callback).
 
-    ``s`` is the base env's true state (it steps the env and indexes `optimal`), ``key`` the
-    learners' state: ``s`` itself, or with ``iparams[I_BELIEF]`` the most likely state of the
-    belief wrapper's filter (`tab`, `sensor_rng`, `bel`; stubs otherwise), which runs after
-    every env step and reset. A filter error (a reading of zero likelihood) ends the call at
-    that step, before its updates, with ``bel[S_INTS][B_ERROR]`` set.
+    ``s`` is the base env's true state (it steps the env and indexes the optimal-action mask),
+    ``key`` the learners' state: ``s`` itself, or with ``belief.on`` the most likely state of
+    the belief wrapper's filter, which runs after every env step and reset. A filter error (a
+    reading of zero likelihood) ends the call at that step, before its updates, with
+    ``belief.state.ints[B_ERROR]`` set.
     """
-    algo = iparams[I_ALGO]
-    m = iparams[I_M]
-    eps_global = iparams[I_EPS_GLOBAL] != 0
-    const_alpha = iparams[I_CONST_ALPHA] != 0
-    has_optimal = iparams[I_HAS_OPTIMAL] != 0
-    max_cycles, stop_at_log = iparams[I_MAX_CYCLES], iparams[I_STOP_AT_LOG] != 0
-    log_interval, num_joint = iparams[I_LOG_INTERVAL], iparams[I_JOINT]
-    block, env_block = iparams[I_BLOCK], iparams[I_ENV_BLOCK]
-    speculate = iparams[I_SPECULATE]
-    replay = iparams[I_REPLAY]
-    joint_table = algo == CQL or algo == JOINT_ACTION_Q or algo == CENTRAL_Q  # noqa: SIM109
-    head_cdf, head_next, head_reward, head_flags = head
-    gamma = fparams[F_GAMMA]
-    omega, alpha, beta = fparams[F_OMEGA], fparams[F_ALPHA], fparams[F_BETA]
-    hysteretic = algo == HYSTERETIC_Q
+    acc, facc, optimal = progress.acc, progress.facc, progress.optimal
+    q, ints, bints = learners.q, env.ints, belief.state.ints
+    head_cdf, num_joint = env.tables.head.cdf, env.num_joint
     num_robots = q.shape[1]
-    has_belief, factored = iparams[I_BELIEF] != 0, iparams[I_FACTORED] != 0
-    noise, sensor_block = fparams[F_NOISE], iparams[I_SENSOR_BLOCK]
-    ibel = bel[S_INTS]
     rows = 0
     done = 0
     while done < n_steps:
-        s = ienv[E_STATE]
-        key = ibel[B_MLS] if has_belief else s
-        if speculate == SPECULATE_ALL:  # the likely next state of every joint action
-            for j in range(num_joint):
-                guess = np.int64(head_next[s * num_joint + j])
-                _prefetch_range(q, guess * q.strides[0], q.strides[0])
-        # ---------------------------------------------------------------- decisions
-        for r in range(num_robots):
-            saved = spos[r, 0]
-            while True:
-                action, was_explored = _decide(
-                    fparams, iparams, sched, r, key, q, n_sa, n_s, hist, policy, gmin,
-                    own, rest, stride, num_own, width, sbuf, spos, vals, weights, positions,
-                    sample, best, True,
-                )  # fmt: skip
-                if action >= 0:
-                    break
-                saved = _refill(r, rngs[r], sbuf, spos, saved, block)
-            actions[r] = action
-            explored[r] = was_explored
-            if speculate == SPECULATE_LAST and r == num_robots - 2:
-                # all but the last robot have chosen: the likely next state of each joint
-                # action still possible, requested while the last robot decides
-                partial = s * num_joint
-                for x in range(r + 1):
-                    partial += actions[x] * team_strides[x]
-                for b in range(num_own[r + 1]):
-                    guess = np.int64(head_next[partial + b * team_strides[r + 1]])
-                    _prefetch_range(q, guess * q.strides[0], q.strides[0])
-            acc[A_DECISIONS] += 1
-            if not explored[r]:
-                acc[A_COORDINATED] += 1
-        if algo == CENTRAL_Q:
-            joint = actions[0]
-        else:
-            joint = 0
-            for r in range(num_robots):
-                joint += actions[r] * team_strides[r]
-        # ---------------------------------------------------------------- env step
-        s2, f, reward = _env_step(
-            s, joint, num_joint, head, outcomes, rewards, env_rng, env_buf, ienv, env_block
+        s = ints[E_STATE]
+        key = bints[B_MLS] if belief.on else s
+        joint = _decide_team(
+            s, key, True, hyper.speculate, hyper, env, learners, layout, streams, scratch
         )
-        collision = (f & F_COLLISION) != 0
-        terminated = (f & F_TERMINAL) != 0
-        if has_belief:  # the wrapper senses s2 and filters
-            _belief_step(s2, joint, terminated, noise, sensor_block, tab, sensor_rng, bel)
-            if ibel[B_ERROR] != 0:
-                ienv[E_STATE] = s2
-                break
-            key2 = ibel[B_MLS]
-        else:
-            key2 = s2
-        ienv[E_STATE] = s2
+        acc[A_DECISIONS] += num_robots
+        for r in range(num_robots):
+            if not learners.explored[r]:
+                acc[A_COORDINATED] += 1
+        s2, key2, collision, terminated, reward, ok = _env_advance(s, joint, env, belief)
+        if not ok:
+            ints[E_STATE] = s2
+            break
         # what the next step reads, requested now: key2's record, s2's first outcomes and
         # optimal row
-        _prefetch_range(q, key2 * q.strides[0], q.strides[0])
+        _prefetch_record(q, key2)
         _prefetch_range(
             head_cdf, s2 * num_joint * head_cdf.strides[0], num_joint * head_cdf.strides[0]
         )
-        if has_optimal:
+        if progress.has_optimal:
             _prefetch_range(optimal, s2 * num_joint, num_joint)
-        ienv[E_CYCLES] += 1
-        ienv[E_COLLISION] = 1 if collision else 0
-        ienv[E_RESET] = 0
-        truncated = (not terminated) and ienv[E_CYCLES] >= max_cycles
-        if has_optimal and optimal[s, joint]:
+        truncated = (not terminated) and ints[E_CYCLES] >= env.max_cycles
+        if progress.has_optimal and optimal[s, joint]:
             acc[A_OPTIMAL] += 1
-        # ---------------------------------------------------------------- updates
         for r in range(num_robots):
-            c = joint if joint_table else own[r, joint]
-            if algo == CQL and eps_global and n_sa[key, r, c] == gmin[r, 0]:
-                gmin[r, 1] -= 1
-                if gmin[r, 1] == 0:
-                    n_sa[key, r, c] += 1
-                    low, count = n_sa[0, r, 0], 0
-                    for x in range(n_sa.shape[0]):
-                        for a in range(width[r]):
-                            v = n_sa[x, r, a]
-                            if v < low:
-                                low, count = v, 1
-                            elif v == low:
-                                count += 1
-                    n_sa[key, r, c] -= 1
-                    gmin[r, 0], gmin[r, 1] = low, count
-            if algo == DISTRIBUTED_Q:
-                n_sa[key, r, c] += 1
-                n_s[key, r] += 1
-                before = q[key, r, 0]
-                for a in range(1, width[r]):
-                    if q[key, r, a] > before:
-                        before = q[key, r, a]
-                if terminated:
-                    target = reward
-                else:
-                    top = q[key2, r, 0]
-                    for a in range(1, width[r]):
-                        if q[key2, r, a] > top:
-                            top = q[key2, r, a]
-                    target = reward + gamma * top
-                if target > q[key, r, c]:
-                    q[key, r, c] = target
-                after = q[key, r, 0]
-                for a in range(1, width[r]):
-                    if q[key, r, a] > after:
-                        after = q[key, r, a]
-                if after > before or policy[key, r] < 0:
-                    for a in range(width[r]):
-                        vals[a] = q[key, r, a]
-                    saved = spos[r, 0]
-                    while True:
-                        choice = _greedy(vals, width[r], r, sbuf, spos, best)
-                        if choice >= 0:
-                            break
-                        saved = _refill(r, rngs[r], sbuf, spos, saved, block)
-                    policy[key, r] = choice
-            else:
-                n_sa[key, r, c] += 1
-                n_s[key, r] += 1
-                _learn(
-                    q, n_sa, r, key, c, reward, key2, terminated, width[r], gamma,
-                    const_alpha, alpha, omega, hysteretic, beta, sched,
-                )  # fmt: skip
-            if algo == CQL:
-                start, length = np.int64(hist[key, r, 0]), np.int64(hist[key, r, 1])
-                if length < m:
-                    at = start + length
-                    hist[key, r, 2 + (at - m if at >= m else at)] = joint
-                    hist[key, r, 1] = length + 1
-                else:
-                    hist[key, r, 2 + start] = joint
-                    hist[key, r, 0] = start + 1 if start + 1 < m else 0
-            if replay > 0:
-                _replay(
-                    q, n_sa, r, key, joint, reward, key2, terminated, replay, buffers, counters,
-                    own, width[r], joint_table, gamma, const_alpha, alpha, omega, hysteretic,
-                    beta, sched,
-                )  # fmt: skip
+            _observe(
+                r, key, joint, reward, key2, terminated, hyper, learners, layout, streams, scratch
+            )
         # ---------------------------------------------------------------- bookkeeping
         facc[G_EPISODE_RETURN] += reward
         facc[G_CUMULATIVE] += reward
@@ -1018,103 +1229,52 @@ def run(
             acc[A_EPISODES] += 1
             acc[A_TOTAL_EPISODES] += 1
             facc[G_EPISODE_RETURN] = 0.0
-            u = _env_uniform(env_rng, env_buf, ienv, env_block)
-            s = _bisect_right(initial_cdf, u)
-            ienv[E_STATE] = s
-            ienv[E_CYCLES] = 0
-            ienv[E_COLLISION] = 0
-            ienv[E_RESET] = 1
-            if has_belief:
-                _belief_reset(s, noise, sensor_block, factored, tab, sensor_rng, bel)
-        if acc[A_TIMESTEPS] % log_interval == 0:
+            _env_reset(env, belief)
+        if acc[A_TIMESTEPS] % progress.log_interval == 0:
             for i in range(NUM_ACC):
-                irows[rows, i] = acc[i]
+                progress.irows[rows, i] = acc[i]
             for i in range(NUM_FACC):
-                frows[rows, i] = facc[i]
+                progress.frows[rows, i] = facc[i]
             rows += 1
             for i in range(A_TOTAL_EPISODES):
                 acc[i] = 0
             facc[G_RETURNS] = 0.0
-            if stop_at_log:
+            if progress.stop_at_log:
                 break
     return done, rows
 
 
 @njit(cache=True, _nrt=False)
-def evaluate(
-    episodes, fparams, iparams, sched,
-    head, outcomes, rewards, initial_cdf,
-    env_rng, env_buf, ienv, tab, sensor_rng, bel,
-    rngs, sbuf, spos, explored,
-    q, n_sa, n_s, hist, policy, gmin,
-    own, rest, stride, num_own, width, team_strides,
-    returns, counts, vals, weights, best, positions, sample, actions,
-):  # fmt: skip
+def evaluate(episodes, hyper, env, belief, streams, learners, layout, scratch, returns, counts):
     """`episodes` episodes of `TabularTeam.predict` (`state.evaluate_compiled`): exploration
-    off, the predict streams in `rngs`/`sbuf`/`spos`, the tables only read. The first episode
-    starts from the env's current state (just reset), the others from a reset. Episode e
-    writes ``returns[e] = (discounted return at fparams[F_GAMMA], return)`` and
-    ``counts[e] = (terminated, steps with a collision, length)``. Returns the episodes done
-    (fewer after a filter error, see `run`)."""
-    algo = iparams[I_ALGO]
-    max_cycles, num_joint = iparams[I_MAX_CYCLES], iparams[I_JOINT]
-    block, env_block = iparams[I_BLOCK], iparams[I_ENV_BLOCK]
-    has_belief, factored = iparams[I_BELIEF] != 0, iparams[I_FACTORED] != 0
-    noise, sensor_block = fparams[F_NOISE], iparams[I_SENSOR_BLOCK]
-    gamma = fparams[F_GAMMA]
-    ibel = bel[S_INTS]
-    num_robots = q.shape[1]
+    off, the predict streams in `streams`, the tables only read. The first episode starts from
+    the env's current state (just reset), the others from a reset. Episode e writes
+    ``returns[e] = (discounted return at hyper.gamma, return)`` and ``counts[e] = (terminated,
+    steps with a collision, length)``. Returns the episodes done (fewer after a filter error,
+    see `run`)."""
+    ints, bints = env.ints, belief.state.ints
     for e in range(episodes):
         if e > 0:
-            s = _bisect_right(initial_cdf, _env_uniform(env_rng, env_buf, ienv, env_block))
-            ienv[E_STATE], ienv[E_CYCLES], ienv[E_COLLISION], ienv[E_RESET] = s, 0, 0, 1
-            if has_belief:
-                _belief_reset(s, noise, sensor_block, factored, tab, sensor_rng, bel)
-                if ibel[B_ERROR] != 0:
-                    return e
+            _env_reset(env, belief)
+            if belief.on and bints[B_ERROR] != 0:
+                return e
         total, discounted, discount = 0.0, 0.0, 1.0
         collisions, length, terminated = 0, 0, False
         while True:
-            s = ienv[E_STATE]
-            key = ibel[B_MLS] if has_belief else s
-            for r in range(num_robots):
-                saved = spos[r, 0]
-                while True:
-                    action, was_explored = _decide(
-                        fparams, iparams, sched, r, key, q, n_sa, n_s, hist, policy, gmin,
-                        own, rest, stride, num_own, width, sbuf, spos, vals, weights, positions,
-                        sample, best, False,
-                    )  # fmt: skip
-                    if action >= 0:
-                        break
-                    saved = _refill(r, rngs[r], sbuf, spos, saved, block)
-                actions[r] = action
-                explored[r] = was_explored
-            if algo == CENTRAL_Q:
-                joint = actions[0]
-            else:
-                joint = 0
-                for r in range(num_robots):
-                    joint += actions[r] * team_strides[r]
-            s2, f, reward = _env_step(
-                s, joint, num_joint, head, outcomes, rewards, env_rng, env_buf, ienv, env_block
+            s = ints[E_STATE]
+            key = bints[B_MLS] if belief.on else s
+            joint = _decide_team(
+                s, key, False, SPECULATE_NONE, hyper, env, learners, layout, streams, scratch
             )
-            terminated = (f & F_TERMINAL) != 0
-            collision = (f & F_COLLISION) != 0
-            if has_belief:
-                _belief_step(s2, joint, terminated, noise, sensor_block, tab, sensor_rng, bel)
-                if ibel[B_ERROR] != 0:
-                    return e
-            ienv[E_STATE] = s2
-            ienv[E_CYCLES] += 1
-            ienv[E_COLLISION] = 1 if collision else 0
-            ienv[E_RESET] = 0
+            _, _, collision, terminated, reward, ok = _env_advance(s, joint, env, belief)
+            if not ok:
+                return e
             total += reward
             discounted += discount * reward
-            discount *= gamma
+            discount *= hyper.gamma
             collisions += 1 if collision else 0
             length += 1
-            if terminated or ienv[E_CYCLES] >= max_cycles:
+            if terminated or ints[E_CYCLES] >= env.max_cycles:
                 break
         returns[e, 0], returns[e, 1] = discounted, total
         counts[e, 0], counts[e, 1], counts[e, 2] = 1 if terminated else 0, collisions, length

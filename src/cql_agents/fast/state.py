@@ -77,12 +77,10 @@ def schedule_tables(explore, temperature, step, epsilon) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- the env
-# (head, outcomes, rewards, initial): head and outcomes are four views each of a record buffer
-EnvTables = tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...], np.ndarray, np.ndarray]
-_ENV_TABLES: weakref.WeakKeyDictionary[Any, EnvTables] = weakref.WeakKeyDictionary()
+_ENV_TABLES: weakref.WeakKeyDictionary[Any, loop.EnvTables] = weakref.WeakKeyDictionary()
 
 
-def env_tables(model) -> EnvTables:
+def env_tables(model) -> loop.EnvTables:
     """The model as `TeamNavEnv.step` and `reset` read it: ``(head, outcomes, rewards, initial)``.
 
     Per row ``s * J + a`` the outcomes of positive probability come first (in the model's order)
@@ -122,15 +120,15 @@ def env_tables(model) -> EnvTables:
         first[...] = value[:, 0]
     initial = np.cumsum(model.initial).astype(np.float64)
     initial[-1] = 1.0
-    cached = (head, outcomes, rewards, initial)
+    cached = loop.EnvTables(head, outcomes, rewards, initial)
     _ENV_TABLES[model] = cached
     return cached
 
 
-def _outcome_views(record: np.ndarray, wide: bool) -> tuple[np.ndarray, ...]:
+def _outcome_views(record: np.ndarray, wide: bool) -> loop.Outcomes:
     """cdf (f8), next state (i4), reward index (u2, or u4 when `wide`) and flags (u1) of
     outcome records (the last axis: 16 or 24 bytes)."""
-    return (
+    return loop.Outcomes(
         _field(record, 0, np.float64),
         _field(record, 8, np.int32),
         _field(record, 12, np.uint32 if wide else np.uint16),
@@ -219,18 +217,21 @@ def check_env(team) -> tuple[Any, Any]:
 
 
 # ---------------------------------------------------------------------- the belief wrapper
-BELIEF_TABLES = (  # `BeliefStateWrapper.filter_tables()` in the kernel's order (loop.T_*)
-    "blocks", "block_ptr", "block_reading", "block_row", "block_base", "allowed",
-    "allowed_count", "likelihood", "near_terminal", "marginals", "neighbours", "neighbour_count",
-    "terminal", "initial_states", "initial_probs", "pose_strides", "pose_counts",
-    "action_strides", "action_counts",
-)  # fmt: skip
-_BELIEF_STUB_DTYPES = (  # dtypes and ranks of the kernel's belief tables (no wrapper: stubs)
-    (np.float64, 3), (np.int64, 1), (np.int64, 1), (np.int64, 1), (np.int64, 1),
-    (np.int64, 3), (np.int64, 2), (np.float64, 3), (np.uint8, 2), (np.float64, 2),
-    (np.int64, 3), (np.int64, 2), (np.uint8, 1), (np.int64, 1), (np.float64, 1),
-    (np.int64, 1), (np.int64, 1), (np.int64, 1), (np.int64, 1), (np.int64, 3), (np.float64, 3),
-)  # fmt: skip
+# dtype and rank of each of the kernel's belief tables (`loop.BeliefTables`): the wrapper's
+# `filter_tables()` of these names, then the model's next states and probabilities
+_BELIEF_TABLES = {
+    "blocks": (np.float64, 3), "block_ptr": (np.int64, 1), "block_reading": (np.int64, 1),
+    "block_row": (np.int64, 1), "block_base": (np.int64, 1), "allowed": (np.int64, 3),
+    "allowed_count": (np.int64, 2), "likelihood": (np.float64, 3),
+    "near_terminal": (np.uint8, 2), "marginals": (np.float64, 2), "neighbours": (np.int64, 3),
+    "neighbour_count": (np.int64, 2), "terminal": (np.uint8, 1),
+    "initial_states": (np.int64, 1), "initial_probs": (np.float64, 1),
+    "pose_strides": (np.int64, 1), "pose_counts": (np.int64, 1),
+    "action_strides": (np.int64, 1), "action_counts": (np.int64, 1),
+    "next_states": (np.int64, 3), "next_probs": (np.float64, 3),
+}  # fmt: skip
+assert tuple(_BELIEF_TABLES) == loop.BeliefTables._fields
+BELIEF_TABLES = loop.BeliefTables._fields[:-2]  # the names read from `filter_tables()`
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:
@@ -240,12 +241,12 @@ def _readonly(array: np.ndarray) -> np.ndarray:
     return view
 
 
-def belief_tables(wrapper, model) -> tuple[np.ndarray, ...]:
+def belief_tables(wrapper, model) -> loop.BeliefTables:
     """The kernel's constant belief tables (`BELIEF_TABLES`, then the model's next states and
     probabilities, which the joint filter predicts through); stubs without a wrapper."""
     if wrapper is None:
-        return tuple(
-            _readonly(np.zeros((1,) * rank, dtype=dtype)) for dtype, rank in _BELIEF_STUB_DTYPES
+        return loop.BeliefTables(
+            *(_readonly(np.zeros((1,) * rank, dtype)) for dtype, rank in _BELIEF_TABLES.values())
         )
     tables = wrapper.filter_tables()
     arrays = [tables[name] for name in BELIEF_TABLES]
@@ -253,17 +254,17 @@ def belief_tables(wrapper, model) -> tuple[np.ndarray, ...]:
         np.asarray(model.next_states, dtype=np.int64),
         np.asarray(model.next_probs, dtype=np.float64),
     ]
-    out = tuple(_readonly(a) for a in arrays)
-    for a, (dtype, rank) in zip(out, _BELIEF_STUB_DTYPES, strict=True):
+    out = loop.BeliefTables(*(_readonly(a) for a in arrays))
+    for a, (dtype, rank) in zip(out, _BELIEF_TABLES.values(), strict=True):
         assert a.dtype == dtype and a.ndim == rank, (a.dtype, a.ndim)
     return out
 
 
-def belief_state(wrapper, model) -> tuple[np.ndarray, ...]:
-    """The wrapper's `get_sim_state` as the kernel's arrays (loop.S_*) with scratch sized for
-    the joint filter: after a correction its support lies in the product of the readings'
-    allowed pose sets, so a prediction makes at most that times `num_outcomes` entries (or the
-    initial distribution's support, for a joint filter's reset); stubs without a wrapper."""
+def belief_state(wrapper, model) -> loop.BeliefState:
+    """The wrapper's `get_sim_state` as the kernel's arrays with scratch sized for the joint
+    filter: after a correction its support lies in the product of the readings' allowed pose
+    sets, so a prediction makes at most that times `num_outcomes` entries (or the initial
+    distribution's support, for a joint filter's reset); stubs without a wrapper."""
     if wrapper is None:
         n = depth = cap = 1
         num_states, block = 1, 1
@@ -294,27 +295,54 @@ def belief_state(wrapper, model) -> tuple[np.ndarray, ...]:
             held_states, held_probs = state["joint"]
             ints[loop.B_JOINT], ints[loop.B_COUNT] = 1, len(held_states)
             states[: len(held_states)], probs[: len(held_states)] = held_states, held_probs
-    return (
-        buffer, ints, vals, sums, readings, states, probs,
-        np.zeros((n, depth + 1)), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64),
-        np.zeros(cap, dtype=np.int64), np.zeros(cap), np.full(num_states, -1, dtype=np.int64),
-    )  # fmt: skip
+    return loop.BeliefState(
+        buffer=buffer,
+        ints=ints,
+        vals=vals,
+        sums=sums,
+        readings=readings,
+        states=states,
+        probs=probs,
+        post=np.zeros((n, depth + 1)),
+        rows=np.zeros(n, dtype=np.int64),
+        digits=np.zeros(n, dtype=np.int64),
+        entry_states=np.zeros(cap, dtype=np.int64),
+        entry_weights=np.zeros(cap),
+        slot=np.full(num_states, -1, dtype=np.int64),
+    )
 
 
-def _belief_write_back(wrapper, bel) -> None:
+def belief_arrays(wrapper, model) -> loop.Belief:
+    """The kernel's `loop.Belief` for `wrapper` (stubs, not ``on``, when None)."""
+    tab, bel = belief_tables(wrapper, model), belief_state(wrapper, model)
+    if wrapper is None:
+        return loop.Belief(False, False, 0.0, 1, tab, np.random.default_rng(0), bel)
+    tables = wrapper.filter_tables()
+    return loop.Belief(
+        on=True,
+        factored=bool(tables["factored"]),
+        noise=float(tables["sensor_noise"]),
+        block=int(tables["uniform_block"]),
+        tables=tab,
+        rng=wrapper.sensor_rng,
+        state=bel,
+    )
+
+
+def belief_write_back(wrapper, bel: loop.BeliefState) -> None:
     """The kernel's belief arrays back into the wrapper (`set_sim_state`)."""
-    ints, readings = bel[loop.S_INTS], bel[loop.S_READINGS]
+    ints, readings = bel.ints, bel.readings
     joint = None
     if ints[loop.B_JOINT]:
         count = int(ints[loop.B_COUNT])
-        joint = (bel[loop.S_STATES][:count].copy(), bel[loop.S_PROBS][:count].copy())
+        joint = (bel.states[:count].copy(), bel.probs[:count].copy())
     wrapper.set_sim_state(
         {
             "bit_generator": wrapper.sensor_rng.bit_generator.state,
-            "uniforms": bel[loop.S_BUFFER][ints[loop.B_POS] : ints[loop.B_LEN]].tolist(),
+            "uniforms": bel.buffer[ints[loop.B_POS] : ints[loop.B_LEN]].tolist(),
             "readings": tuple(readings[0].tolist()),
-            "vals": None if joint is not None else bel[loop.S_VALS].copy(),
-            "sums": None if joint is not None else bel[loop.S_SUMS].tolist(),
+            "vals": None if joint is not None else bel.vals.copy(),
+            "sums": None if joint is not None else bel.sums.tolist(),
             "joint": joint,
             "mls": int(ints[loop.B_MLS]),
             "warned": wrapper.get_sim_state()["warned"],
@@ -383,7 +411,9 @@ def state_records(num_states: int, num_robots: int, width: int, m: int, counts, 
     return views["q"], views["n_sa"], views["n_s"], views["hist"]
 
 
-def pack(team, algo: int, total_timesteps: int = 0, replay: bool = True) -> dict[str, Any]:
+def pack(
+    team, algo: int, total_timesteps: int = 0, replay: bool = True
+) -> tuple[loop.Learners, loop.Layout, loop.Streams]:
     """The learners' tables, histories, counters and streams as per-state records and
     stacked per-robot arrays (without `replay`, stubs for the replay rings)."""
     learners = team.learners
@@ -412,104 +442,102 @@ def pack(team, algo: int, total_timesteps: int = 0, replay: bool = True) -> dict
             gmin[r] = t["global_min"]
         if "policy" in t:
             policy[:, r] = t["policy"]
-    buffers, counters = _replay_arrays(learners, tables, total_timesteps if replay else None)
+    ring, counters = _replay_arrays(learners, tables, total_timesteps if replay else None)
+    arrays = loop.Learners(
+        q=q,
+        n_sa=n_sa,
+        n_s=n_s,
+        hist=hist,
+        policy=policy,
+        gmin=gmin,
+        explored=np.array([learner.explored for learner in learners], dtype=np.bool_),
+        ring=ring,
+        counters=counters,
+    )
+    layout = loop.Layout(
+        own=np.array([list(learner.own) for learner in learners], dtype=np.int64),
+        rest=np.array([list(learner.rest) for learner in learners], dtype=np.int64),
+        stride=np.array([learner.stride for learner in learners], dtype=np.int64),
+        num_own=np.array([learner.num_own for learner in learners], dtype=np.int64),
+        width=width,
+        team_strides=np.array(team.adapter.strides, dtype=np.int64),
+    )
     k = learners[0].k if algo == loop.CQL else 1
-    rngs, sbuf, spos = stream_arrays([learner.stream for learner in learners], k)
-    return {
-        "rngs": rngs,
-        "sbuf": sbuf,
-        "spos": spos,
-        "explored": np.array([learner.explored for learner in learners], dtype=np.bool_),
-        "q": q,
-        "n_sa": n_sa,
-        "n_s": n_s,
-        "hist": hist,
-        "policy": policy,
-        "gmin": gmin,
-        "buffers": buffers,
-        "counters": counters,
-        "own": np.array([list(learner.own) for learner in learners], dtype=np.int64),
-        "rest": np.array([list(learner.rest) for learner in learners], dtype=np.int64),
-        "stride": np.array([learner.stride for learner in learners], dtype=np.int64),
-        "num_own": np.array([learner.num_own for learner in learners], dtype=np.int64),
-        "width": width,
-        "team_strides": np.array(team.adapter.strides, dtype=np.int64),
-        "num_joint": num_joint,
-        "m": m,
-    }
+    streams = stream_arrays([learner.stream for learner in learners], k)
+    return arrays, layout, streams
 
 
-def stream_arrays(streams, k: int = 1) -> tuple[tuple, np.ndarray, np.ndarray]:
+def stream_arrays(streams, k: int = 1) -> loop.Streams:
     """`UniformStream`s as the kernel reads them: their Generators, and each one's unread rest
-    in a row of ``sbuf`` (``spos[r] = [read, held]``) with room for a refill after the draws of
+    in a row of ``buf`` (``pos[r] = [read, held]``) with room for a refill after the draws of
     an unfinished decision (at most k + 2 of them)."""
     rests = [stream.get_state()["rest"] for stream in streams]
-    sbuf = np.zeros((len(streams), max([BLOCK, *map(len, rests)]) + BLOCK + k + 2))
-    spos = np.zeros((len(streams), 2), dtype=np.int64)
+    buf = np.zeros((len(streams), max([BLOCK, *map(len, rests)]) + BLOCK + k + 2))
+    pos = np.zeros((len(streams), 2), dtype=np.int64)
     for r, rest in enumerate(rests):
-        sbuf[r, : len(rest)] = rest
-        spos[r, 1] = len(rest)
-    return tuple(stream.rng for stream in streams), sbuf, spos
+        buf[r, : len(rest)] = rest
+        pos[r, 1] = len(rest)
+    return loop.Streams(tuple(stream.rng for stream in streams), buf, pos, BLOCK)
 
 
-def _set_streams(streams, sbuf, spos) -> None:
+def _set_streams(streams, arrays: loop.Streams) -> None:
     """The kernel's stream buffers back into the `UniformStream`s (their Generators advanced
     in place)."""
-    for stream, (pos, length), row in zip(streams, spos, sbuf, strict=True):
+    for stream, (pos, length), row in zip(streams, arrays.pos, arrays.buf, strict=True):
         stream.set_state(
             {"bit_generator": stream.rng.bit_generator.state, "rest": row[pos:length].tolist()}
         )
 
 
-def _replay_arrays(learners, tables, total_timesteps: int | None) -> tuple[tuple, np.ndarray]:
+def _replay_arrays(learners, tables, total_timesteps: int | None) -> tuple[loop.Ring, np.ndarray]:
     """The replay rings as ``(robot, slot)`` arrays, one per field, sized for the slots this
     call can reach, and the ``[added, draws]`` counters (stubs without replay, or when
     `total_timesteps` is None: a call that does not learn)."""
     num_robots = len(learners)
     counters = np.zeros((num_robots, 2), dtype=np.int64)
     if not learners[0].replay or total_timesteps is None:
-        return tuple(np.zeros((num_robots, 1), dtype) for dtype in DTYPES), counters
+        return loop.Ring(*(np.zeros((num_robots, 1), dtype) for dtype in DTYPES)), counters
     held = [len(t["replay_s"]) for t in tables]
     room = min(learners[0].buffer.capacity, max(held) + total_timesteps)
-    buffers = tuple(np.zeros((num_robots, room), dtype) for dtype in DTYPES)
+    ring = loop.Ring(*(np.zeros((num_robots, room), dtype) for dtype in DTYPES))
     for r, t in enumerate(tables):
-        for buffer, name in zip(buffers, COLUMNS, strict=True):
+        for buffer, name in zip(ring, COLUMNS, strict=True):
             buffer[r, : held[r]] = t[f"replay_{name}"]
         counters[r] = t["replay_counters"]
-    return buffers, counters
+    return ring, counters
 
 
-def unpack(team, algo: int, arrays: dict[str, Any]) -> None:
+def unpack(team, algo: int, arrays: loop.Learners, layout: loop.Layout, streams: loop.Streams):
     """Write the kernel's arrays back into the learners' Python tables and streams."""
-    m = arrays["m"]
     ordered = None
     if algo == loop.CQL:
-        hist = arrays["hist"].astype(np.int64)
+        hist = arrays.hist.astype(np.int64)
+        m = hist.shape[2] - 2
         start, length = hist[..., :1], hist[..., 1:2]
         ordered = np.take_along_axis(hist[..., 2:], (start + np.arange(m)) % m, axis=2)
         ordered[np.arange(m) >= length] = -1
     for r, learner in enumerate(team.learners):
-        w = int(arrays["width"][r])
+        w = int(layout.width[r])
         tables = {
-            "q": arrays["q"][:, r, :w],
-            "n_sa": arrays["n_sa"][:, r, :w],
-            "n_s": arrays["n_s"][:, r],
+            "q": arrays.q[:, r, :w],
+            "n_sa": arrays.n_sa[:, r, :w],
+            "n_s": arrays.n_s[:, r],
         }
         if ordered is not None:
             tables["history"] = ordered[:, r]
-            tables["global_min"] = arrays["gmin"][r]
+            tables["global_min"] = arrays.gmin[r]
         if algo == loop.DISTRIBUTED_Q:
-            tables["policy"] = arrays["policy"][:, r]
+            tables["policy"] = arrays.policy[:, r]
         if learner.replay:
-            counters = arrays["counters"][r]
-            held = min(int(counters[0]), arrays["buffers"][0].shape[1])
-            for buffer, name in zip(arrays["buffers"], COLUMNS, strict=True):
+            counters = arrays.counters[r]
+            held = min(int(counters[0]), arrays.ring.s.shape[1])
+            for buffer, name in zip(arrays.ring, COLUMNS, strict=True):
                 tables[f"replay_{name}"] = buffer[r, :held]
             tables["replay_counters"] = counters
         with _gc_paused():  # the new tables are many small lists: no collection per thousand
             learner.load_tables(tables)
-        learner.explored = bool(arrays["explored"][r])
-    _set_streams([learner.stream for learner in team.learners], arrays["sbuf"], arrays["spos"])
+        learner.explored = bool(arrays.explored[r])
+    _set_streams([learner.stream for learner in team.learners], streams)
 
 
 @contextlib.contextmanager
@@ -525,80 +553,54 @@ def _gc_paused():
             gc.enable()
 
 
-def _params(team, algo: int, optimal_known: bool, log_interval: int, env, arrays) -> tuple:
+def hyperparameters(team, algo: int) -> loop.Hyper:
+    """The learners' hyperparameters and schedule tables as the kernel reads them."""
     explore, temperature, step = _schedules(team)
     learner = team.learners[0]
-    fparams = np.zeros(loop.NUM_FPARAMS)
-    iparams = np.zeros(loop.NUM_IPARAMS, dtype=np.int64)
-    fparams[loop.F_GAMMA] = learner.gamma
-    fparams[[loop.F_EXP_START, loop.F_EXP_SCALE, loop.F_EXP_POWER]] = (
-        explore.start,
-        explore.scale,
-        explore.power,
-    )
-    fparams[[loop.F_TEMP_START, loop.F_TEMP_SCALE, loop.F_TEMP_POWER]] = (
-        temperature.start,
-        temperature.scale,
-        temperature.power,
-    )
-    fparams[loop.F_OMEGA] = step.omega
-    iparams[loop.I_CONST_ALPHA] = step.constant is not None
-    fparams[loop.F_ALPHA] = step.constant if step.constant is not None else 0.0
-    if algo == loop.HYSTERETIC_Q:
-        fparams[loop.F_BETA] = learner.beta
+    epsilon, k, m = None, 0, 0
     if algo == loop.CQL:
-        epsilon = learner.epsilon
+        epsilon, k, m = learner.epsilon, learner.k, learner.m
         if type(epsilon) is not Epsilon:
             raise NotImplementedError(
                 f"backend='numba' knows the Epsilon schedule only, got {type(epsilon).__name__}"
             )
-        fparams[loop.F_EPS_C], fparams[loop.F_EPS_P] = epsilon.c, epsilon.p
-        iparams[loop.I_EPS_GLOBAL] = epsilon.scope == "global"
-        iparams[loop.I_K], iparams[loop.I_M] = learner.k, learner.m
-        iparams[loop.I_TIE_VALUE] = learner.tie_break == "value"
-    iparams[loop.I_ALGO] = algo
-    iparams[loop.I_NEUMAIER] = sys.version_info >= (3, 12)
-    iparams[loop.I_HAS_OPTIMAL] = optimal_known
-    iparams[loop.I_MAX_CYCLES] = env.max_cycles
-    iparams[loop.I_LOG_INTERVAL] = log_interval
-    iparams[loop.I_JOINT] = arrays["num_joint"]
-    iparams[loop.I_BLOCK], iparams[loop.I_ENV_BLOCK] = BLOCK, ENV_BLOCK
-    iparams[loop.I_SPECULATE] = SPECULATE.get(algo, loop.SPECULATE_NONE)
-    iparams[loop.I_REPLAY] = learner.replay
-    return fparams, iparams
-
-
-def _team_schedules(team, algo: int) -> np.ndarray:
-    explore, temperature, step = _schedules(team)
-    epsilon = team.learners[0].epsilon if algo == loop.CQL else None
-    return schedule_tables(explore, temperature, step, epsilon)
-
-
-def _scratch(team, arrays, iparams) -> tuple[np.ndarray, ...]:
-    """vals, weights, best, positions, sample, actions (the kernel cannot allocate)."""
-    max_own, k = int(arrays["num_own"].max()), int(iparams[loop.I_K])
-    return (
-        np.empty(max_own),
-        np.empty(max_own),
-        np.empty(max(max_own, arrays["num_joint"]), dtype=np.int64),
-        np.empty(max(arrays["m"], 1), dtype=np.int64),
-        np.empty(max(k, 1), dtype=np.int64),
-        np.empty(len(team.learners), dtype=np.int64),
+    return loop.Hyper(  # each field of one Python type: one compiled kernel
+        algo=algo,
+        gamma=float(learner.gamma),
+        explore_start=float(explore.start),
+        explore_scale=float(explore.scale),
+        explore_power=float(explore.power),
+        temperature_start=float(temperature.start),
+        temperature_scale=float(temperature.scale),
+        temperature_power=float(temperature.power),
+        omega=float(step.omega),
+        constant_step=step.constant is not None,
+        alpha=float(step.constant) if step.constant is not None else 0.0,
+        beta=float(learner.beta) if algo == loop.HYSTERETIC_Q else 0.0,
+        epsilon_global=epsilon is not None and epsilon.scope == "global",
+        epsilon_c=float(epsilon.c) if epsilon is not None else 0.0,
+        epsilon_p=float(epsilon.p) if epsilon is not None else 0.0,
+        k=int(k),
+        m=int(m),
+        tie_value=algo == loop.CQL and learner.tie_break == "value",
+        replay=int(learner.replay),
+        neumaier=sys.version_info >= (3, 12),
+        speculate=SPECULATE.get(algo, loop.SPECULATE_NONE),
+        schedules=schedule_tables(explore, temperature, step, epsilon),
     )
 
 
-def _belief_arrays(wrapper, model, fparams, iparams) -> tuple:
-    """The kernel's ``(tab, sensor_rng, bel)`` for `wrapper` (stubs when None), and its
-    parameters set in `fparams`/`iparams`."""
-    tab, bel = belief_tables(wrapper, model), belief_state(wrapper, model)
-    if wrapper is None:
-        return tab, np.random.default_rng(0), bel
-    tables = wrapper.filter_tables()
-    iparams[loop.I_BELIEF] = 1
-    iparams[loop.I_FACTORED] = bool(tables["factored"])
-    iparams[loop.I_SENSOR_BLOCK] = tables["uniform_block"]
-    fparams[loop.F_NOISE] = tables["sensor_noise"]
-    return tab, wrapper.sensor_rng, bel
+def scratch(layout: loop.Layout, hyper: loop.Hyper, num_joint: int) -> loop.Scratch:
+    """The kernel's scratch arrays (it cannot allocate)."""
+    max_own = int(layout.num_own.max())
+    return loop.Scratch(
+        vals=np.empty(max_own),
+        weights=np.empty(max_own),
+        best=np.empty(max(max_own, num_joint), dtype=np.int64),
+        positions=np.empty(max(hyper.m, 1), dtype=np.int64),
+        sample=np.empty(max(hyper.k, 1), dtype=np.int64),
+        actions=np.empty(len(layout.width), dtype=np.int64),
+    )
 
 
 FILTER_ERROR = (
@@ -637,14 +639,11 @@ def learn_compiled(
         raise NotImplementedError("backend='numba' does not support action masks")
     total_timesteps, log_interval = int(total_timesteps), int(log_interval)
 
-    arrays = pack(team, algo, total_timesteps)
-    fparams, iparams = _params(
-        team, algo, team.training.optimal is not None, log_interval, world, arrays
-    )
-    tables = env_tables(model)
-    optimal = np.ascontiguousarray(team.training.optimal, dtype=np.bool_)
-    env_buf, ienv = _env_arrays(world, reset=False)
-    btab, sensor_rng, bel = _belief_arrays(wrapper, model, fparams, iparams)
+    num_joint = team.learners[0].num_joint
+    packed = learners, layout, streams = pack(team, algo, total_timesteps)
+    hyper = hyperparameters(team, algo)
+    env_arrays = _env_arrays(world, num_joint, reset=False)
+    belief = belief_arrays(wrapper, model)
     acc = np.zeros(loop.NUM_ACC, dtype=np.int64)
     acc[loop.A_TOTAL_EPISODES] = team.training.episodes
     acc[loop.A_TIMESTEPS] = team.num_timesteps
@@ -652,7 +651,6 @@ def learn_compiled(
 
     if callback is not None:
         chunk = log_interval
-        iparams[loop.I_STOP_AT_LOG] = 1
     elif progress_bar:
         chunk = max(log_interval, PROGRESS_CHUNK // log_interval * log_interval)
     else:
@@ -660,9 +658,22 @@ def learn_compiled(
     max_rows = min(chunk, total_timesteps) // log_interval + 1
     irows = np.zeros((max_rows, loop.NUM_ACC), dtype=np.int64)
     frows = np.zeros((max_rows, loop.NUM_FACC))
+    counters = loop.Progress(
+        acc=acc,
+        facc=facc,
+        irows=irows,
+        frows=frows,
+        optimal=np.ascontiguousarray(team.training.optimal, dtype=np.bool_),
+        has_optimal=team.training.optimal is not None,
+        log_interval=log_interval,
+        stop_at_log=callback is not None,
+    )
+    work = scratch(layout, hyper, num_joint)
     progress = ProgressLine(total_timesteps) if progress_bar else None
-    a = arrays
-    sched, scratch = _team_schedules(team, algo), _scratch(team, arrays, iparams)
+
+    def write_back() -> None:
+        _write_back(team, world, wrapper, algo, packed, counters, env_arrays, belief)
+
     start = tick = time.perf_counter()
     remaining, stopped = total_timesteps, False
     try:
@@ -670,16 +681,12 @@ def learn_compiled(
             first_step = int(acc[loop.A_TIMESTEPS])
             t0 = time.perf_counter()
             done, rows = loop.run(
-                min(remaining, chunk), fparams, iparams, sched,
-                *tables, optimal, world.np_random, env_buf, ienv, btab, sensor_rng, bel,
-                a["rngs"], a["sbuf"], a["spos"], a["explored"],
-                a["q"], a["n_sa"], a["n_s"], a["hist"], a["policy"],
-                a["gmin"], a["buffers"], a["counters"], a["own"], a["rest"], a["stride"], a["num_own"], a["width"],
-                a["team_strides"], acc, facc, irows, frows, *scratch,
+                min(remaining, chunk), hyper, env_arrays, belief, streams, learners, layout,
+                counters, work,
             )  # fmt: skip
             t1 = time.perf_counter()
             remaining -= done
-            if bel[loop.S_INTS][loop.B_ERROR]:
+            if belief.state.ints[loop.B_ERROR]:
                 raise RuntimeError(FILTER_ERROR)
             for i in range(rows):
                 step = int(irows[i, loop.A_TIMESTEPS])
@@ -701,54 +708,66 @@ def learn_compiled(
                 if progress:
                     progress.update(step)
                 if callback is not None:
-                    # the callback may predict or save: give it the current tables
-                    _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, bel)
+                    write_back()  # the callback may predict or save: give it the current tables
                     stopped = callback(row) is False
     finally:
-        _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, bel)
+        write_back()
         if progress:
             progress.close()
     return team
 
 
-def _env_arrays(world, reset: bool) -> tuple[np.ndarray, np.ndarray]:
-    """The world's simulation state (`TeamNavEnv.get_sim_state`) as the kernel's env buffer and
-    integer state; `reset`: the episode has just been reset (no collision yet)."""
+def _env_arrays(world, num_joint: int, reset: bool) -> loop.Env:
+    """The world's model tables and simulation state (`TeamNavEnv.get_sim_state`) as the
+    kernel's `loop.Env`; `reset`: the episode has just been reset (no collision yet)."""
     sim = world.get_sim_state()
     rest = sim["uniforms"]
-    env_buf = np.zeros(max(ENV_BLOCK, len(rest)))
-    env_buf[: len(rest)] = rest
+    buf = np.zeros(max(ENV_BLOCK, len(rest)))
+    buf[: len(rest)] = rest
     collision = 0 if reset else int(sim["last_collision"])
-    ienv = np.array(
+    ints = np.array(
         [0, len(rest), sim["state"], sim["cycles"], collision, int(reset)], dtype=np.int64
     )
-    return env_buf, ienv
+    return loop.Env(
+        tables=env_tables(world.model),
+        rng=world.np_random,
+        buf=buf,
+        ints=ints,
+        block=ENV_BLOCK,
+        max_cycles=int(world.max_cycles),
+        num_joint=int(num_joint),
+    )
 
 
-def _env_write_back(world, env_buf, ienv, agents) -> None:
+def _env_write_back(world, env: loop.Env, agents) -> None:
     """The kernel's env state back into the world (`TeamNavEnv.set_sim_state`)."""
+    ints = env.ints
     world.set_sim_state(
         {
-            "uniforms": env_buf[ienv[loop.E_POS] : ienv[loop.E_LEN]].tolist(),
-            "state": int(ienv[loop.E_STATE]),
-            "cycles": int(ienv[loop.E_CYCLES]),
-            "last_collision": bool(ienv[loop.E_COLLISION]),
+            "uniforms": env.buf[ints[loop.E_POS] : ints[loop.E_LEN]].tolist(),
+            "state": int(ints[loop.E_STATE]),
+            "cycles": int(ints[loop.E_CYCLES]),
+            "last_collision": bool(ints[loop.E_COLLISION]),
             "agents": list(agents),
         }
     )
 
 
-def _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, bel) -> None:
-    unpack(team, algo, arrays)
+def _write_back(
+    team, world, wrapper, algo: int, packed, counters: loop.Progress, env: loop.Env, belief
+) -> None:
+    """The kernel's arrays back into the team, its learners, the world and the wrapper."""
+    unpack(team, algo, *packed)
+    acc, facc = counters.acc, counters.facc
     team.num_timesteps = int(acc[loop.A_TIMESTEPS])
     team.training.episodes = int(acc[loop.A_TOTAL_EPISODES])
     team.training.cumulative = float(facc[loop.G_CUMULATIVE])
     team.training.episode_return = float(facc[loop.G_EPISODE_RETURN])
     team.training.pending_keys = None
-    _env_write_back(world, env_buf, ienv, world.possible_agents)
-    state = int(ienv[loop.E_STATE])
+    _env_write_back(world, env, world.possible_agents)
+    state = int(env.ints[loop.E_STATE])
     infos: dict[str, dict[str, Any]]
-    if ienv[loop.E_RESET]:
+    if env.ints[loop.E_RESET]:
         infos = {agent: {} for agent in world.agents}
     else:
         infos = {agent: {"collision": world.last_collision} for agent in world.agents}
@@ -756,7 +775,7 @@ def _write_back(team, world, wrapper, algo, arrays, acc, facc, env_buf, ienv, be
         team.training.observations = dict.fromkeys(world.agents, world.observation_of(state))
         team.training.infos = infos
     else:
-        _belief_write_back(wrapper, bel)
+        belief_write_back(wrapper, belief.state)
         team.training.observations, team.training.infos = wrapper.outputs(infos)
 
 
@@ -833,29 +852,24 @@ def evaluate_compiled(team, env, episodes: int, seed: int | None, gamma: float |
         raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
     algo = _algorithm(team)
     env.reset(seed=seed)
-    arrays = pack(team, algo, 0, replay=False)
-    fparams, iparams = _params(team, algo, False, 1, world, arrays)
-    fparams[loop.F_GAMMA] = gamma
-    rngs, sbuf, spos = stream_arrays(team.predict_streams, max(int(iparams[loop.I_K]), 1))
-    env_buf, ienv = _env_arrays(world, reset=True)
-    btab, sensor_rng, bel = _belief_arrays(wrapper, model, fparams, iparams)
+    learners, layout, _ = pack(team, algo, 0, replay=False)
+    hyper = hyperparameters(team, algo)._replace(gamma=float(gamma))
+    streams = stream_arrays(team.predict_streams, max(hyper.k, 1))
+    num_joint = team.learners[0].num_joint
+    env_arrays = _env_arrays(world, num_joint, reset=True)
+    belief = belief_arrays(wrapper, model)
     returns = np.zeros((episodes, 2))
     counts = np.zeros((episodes, 3), dtype=np.int64)
-    a = arrays
     done = loop.evaluate(
-        episodes, fparams, iparams, _team_schedules(team, algo),
-        *env_tables(model), world.np_random, env_buf, ienv, btab, sensor_rng, bel,
-        rngs, sbuf, spos, a["explored"],
-        a["q"], a["n_sa"], a["n_s"], a["hist"], a["policy"], a["gmin"],
-        a["own"], a["rest"], a["stride"], a["num_own"], a["width"], a["team_strides"],
-        returns, counts, *_scratch(team, a, iparams),
+        episodes, hyper, env_arrays, belief, streams, learners, layout,
+        scratch(layout, hyper, num_joint), returns, counts,
     )  # fmt: skip
-    _set_streams(team.predict_streams, sbuf, spos)
+    _set_streams(team.predict_streams, streams)
     for learner in team.learners:
         learner.explored = False
-    _env_write_back(world, env_buf, ienv, [])
+    _env_write_back(world, env_arrays, [])
     if wrapper is not None:
-        _belief_write_back(wrapper, bel)
+        belief_write_back(wrapper, belief.state)
     if done < episodes:
         raise RuntimeError(FILTER_ERROR)
     return {
