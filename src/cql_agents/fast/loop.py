@@ -39,7 +39,9 @@ counters of `TabularTeam.learn`. Its arguments are grouped by meaning in the nam
   `_observe`, `_learn`, `_replay`, ...) are inlined by numba itself (``inline="always"``, at the
   Numba IR level, before LLVM): measured on the maze, CQL +30% CPU steps/s, IndependentQ +50%,
   CentralQ +60%, compiling ~1 s longer; `_replay` as a call (its named tuples flattened into
-  ~200 arguments) was 10-15% slower;
+  ~200 arguments) was 10-15% slower. Small helpers (`_take`, `_env_uniform`, `_greedy`, ...)
+  take the arrays they touch, not the named tuples, and are left to LLVM to inline: every
+  numba-level inline site adds compile time;
 - with ``Belief.on``, `BeliefStateWrapper`'s sensor and exact filter run after every env step
   and reset (`_belief_step`, `_belief_reset`): the sensor's own Generator and 1024-draw buffer,
   the factored filter's per-robot blocks with the products added in the wrapper's order, the
@@ -378,16 +380,15 @@ def _python_sum(values, n, neumaier):
 
 
 # ---------------------------------------------------------------------- the env
-@njit(cache=True, _nrt=False, inline="always")
-def _env_uniform(env):
-    """`TeamNavEnv._uniform`: the next buffered draw, refilled with ``env.rng.random(block)``
-    (one draw at a time, the same values) when the buffer is used up."""
-    buf, ints = env.buf, env.ints
+@njit(cache=True, _nrt=False)
+def _env_uniform(rng, buf, ints, block):
+    """`TeamNavEnv._uniform`: the next buffered draw, refilled with ``rng.random(block)`` (one
+    draw at a time, the same values) when the buffer is used up."""
     i = ints[E_POS]
     if i == ints[E_LEN]:
-        for j in range(env.block):
-            buf[j] = env.rng.random()
-        ints[E_LEN] = env.block
+        for j in range(block):
+            buf[j] = rng.random()
+        ints[E_LEN] = block
         i = 0
     ints[E_POS] = i + 1
     return buf[i]
@@ -398,7 +399,7 @@ def _env_step(s, joint, env):
     """`TeamNavEnv.step`'s outcome of `joint` in `s`: (next state, flags, reward)."""
     head, rewards = env.tables.head, env.tables.rewards
     row = s * env.num_joint + joint
-    u = _env_uniform(env)
+    u = _env_uniform(env.rng, env.buf, env.ints, env.block)
     if u < head.cdf[row]:  # the first outcome (the likeliest on the topo_nav worlds)
         return np.int64(head.next_state[row]), head.flags[row], rewards[head.reward[row]]
     # bisect_right: the first outcome whose cdf exceeds u (the last kept one's is 1.0)
@@ -440,7 +441,7 @@ def _env_advance(s, joint, env, belief):
 def _env_reset(env, belief):
     """`TeamNavEnv.reset` (no seed) and the belief wrapper's reset after it (which may set the
     filter's error flag)."""
-    s = _bisect_right(env.tables.initial, _env_uniform(env))
+    s = _bisect_right(env.tables.initial, _env_uniform(env.rng, env.buf, env.ints, env.block))
     ints = env.ints
     ints[E_STATE], ints[E_CYCLES], ints[E_COLLISION], ints[E_RESET] = s, 0, 0, 1
     if belief.on:
@@ -703,7 +704,7 @@ def _decide_team(s, key, explore, speculate, hyper, env, learners, layout, strea
 
 
 # ---------------------------------------------------------------------- the learners' updates
-@njit(cache=True, _nrt=False, inline="always")
+@njit(cache=True, _nrt=False)
 def _joint_table(algo):
     """The learner's table has a column per joint action (`TabularLearner.column`)."""
     return algo == CQL or algo == JOINT_ACTION_Q or algo == CENTRAL_Q  # noqa: SIM109
@@ -801,7 +802,7 @@ def _global_min_observe(r, s, c, n_sa, gmin, width):
         gmin[r, 0], gmin[r, 1] = low, count
 
 
-@njit(cache=True, _nrt=False, inline="always")
+@njit(cache=True, _nrt=False)
 def _append_history(r, s, joint, hist, m):
     """`CoordinatedQLearner.observe`'s ``history[s].append(joint)`` on robot r's ring."""
     start, length = np.int64(hist[s, r, 0]), np.int64(hist[s, r, 1])

@@ -507,7 +507,9 @@ def _replay_arrays(learners, tables, total_timesteps: int | None) -> tuple[loop.
     return ring, counters
 
 
-def unpack(team, algo: int, arrays: loop.Learners, layout: loop.Layout, streams: loop.Streams):
+def unpack(
+    team, algo: int, arrays: loop.Learners, layout: loop.Layout, streams: loop.Streams
+) -> None:
     """Write the kernel's arrays back into the learners' Python tables and streams."""
     ordered = None
     if algo == loop.CQL:
