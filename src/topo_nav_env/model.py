@@ -91,14 +91,12 @@ def _gib(size: float) -> str:
     return f"{size / 2**30:,.1f} GiB" if size >= 2**27 else f"{size / 2**20:,.1f} MiB"
 
 
-@dataclass(frozen=True)
-class JointCounts:
-    """Sizes of the joint game of some robots' motions, known without building it (Python ints:
-    they may exceed int64)."""
+class _JointSizes:
+    """The sizes of a joint game from its robots' pose and action counts (Python ints: they may
+    exceed int64)."""
 
     pose_counts: tuple[int, ...]
     action_counts: tuple[int, ...]
-    outcome_counts: tuple[int, ...]  # the padded outcome width of each robot's motion table
 
     @property
     def num_robots(self) -> int:
@@ -111,6 +109,16 @@ class JointCounts:
     @property
     def num_joint_actions(self) -> int:
         return math.prod(self.action_counts)
+
+
+@dataclass(frozen=True)
+class JointCounts(_JointSizes):
+    """Sizes of the joint game of some robots' motions, known without building it (Python ints:
+    they may exceed int64)."""
+
+    pose_counts: tuple[int, ...]
+    action_counts: tuple[int, ...]
+    outcome_counts: tuple[int, ...]  # the padded outcome width of each robot's motion table
 
     @property
     def num_outcomes(self) -> int:
@@ -178,7 +186,7 @@ def check_budget_bytes(value) -> int:
 
 
 @dataclass(frozen=True, eq=False)
-class TabularModel:
+class TabularModel(_JointSizes):
     """A finite team Markov game in padded sparse form (see the module docstring)."""
 
     pose_counts: tuple[int, ...]
@@ -205,18 +213,6 @@ class TabularModel:
             raise ValueError(f"transition row (state {s}, joint action {a}) sums to {sums[s, a]}")
 
     # ------------------------------------------------------------------ sizes and indexing
-    @property
-    def num_robots(self) -> int:
-        return len(self.pose_counts)
-
-    @property
-    def num_states(self) -> int:
-        return math.prod(self.pose_counts)
-
-    @property
-    def num_joint_actions(self) -> int:
-        return math.prod(self.action_counts)
-
     @property
     def num_outcomes(self) -> int:
         return self.next_states.shape[2]
