@@ -110,7 +110,7 @@ class Hyper(NamedTuple):
     epsilon_global: bool  # CQL's Epsilon: c * n ** -p, n the global or the state's minimum
     epsilon_c: float
     epsilon_p: float
-    k: int  # CQL's sample size and history length (1 for the baselines)
+    k: int  # CQL's sample size and history length (0 for the baselines)
     m: int
     tie_value: bool  # CQL's tie_break == "value"
     replay: int  # replayed transitions per update (0: none)
