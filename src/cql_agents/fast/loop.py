@@ -381,17 +381,24 @@ def _python_sum(values, n, neumaier):
 
 # ---------------------------------------------------------------------- the env
 @njit(cache=True, _nrt=False)
-def _env_uniform(rng, buf, ints, block):
-    """`TeamNavEnv._uniform`: the next buffered draw, refilled with ``rng.random(block)`` (one
-    draw at a time, the same values) when the buffer is used up."""
-    i = ints[E_POS]
-    if i == ints[E_LEN]:
+def _buffered_uniform(rng, buf, ints, pos, length, block):
+    """The next buffered draw (``ints[pos]`` the next index, ``ints[length]`` the filled size),
+    refilled with ``rng.random(block)`` (one draw at a time, the same values) when used up: the
+    env's `TeamNavEnv._uniform` and the sensor's buffer alike."""
+    i = ints[pos]
+    if i == ints[length]:
         for j in range(block):
             buf[j] = rng.random()
-        ints[E_LEN] = block
+        ints[length] = block
         i = 0
-    ints[E_POS] = i + 1
+    ints[pos] = i + 1
     return buf[i]
+
+
+@njit(cache=True, _nrt=False)
+def _env_uniform(rng, buf, ints, block):
+    """`TeamNavEnv._uniform`: the env's next buffered draw."""
+    return _buffered_uniform(rng, buf, ints, E_POS, E_LEN, block)
 
 
 @njit(cache=True, _nrt=False, inline="always")
@@ -884,14 +891,7 @@ def _observe(r, s, joint, reward, s2, terminated, hyper, learners, layout, strea
 @njit(cache=True, _nrt=False)
 def _sensor_uniform(rng, buf, ibel, block):
     """The wrapper's next sensor uniform: its buffer refilled with ``rng.random(block)``."""
-    i = ibel[B_POS]
-    if i == ibel[B_LEN]:
-        for j in range(block):
-            buf[j] = rng.random()
-        ibel[B_LEN] = block
-        i = 0
-    ibel[B_POS] = i + 1
-    return buf[i]
+    return _buffered_uniform(rng, buf, ibel, B_POS, B_LEN, block)
 
 
 @njit(cache=True, _nrt=False)
