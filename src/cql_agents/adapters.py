@@ -301,6 +301,8 @@ class EnvAdapter:
         # the exact model of the world underneath (wrapped or not): ground truth for metrics,
         # None when the world has none or it is over its memory budget (the world steps without)
         self.model = exact_model(base)
+        # the joint game's sizes, known without the model (which may be over its budget)
+        self.counts = base.joint_counts() if hasattr(base, "joint_counts") else self.model
         if state_fn is None and state_key == "state" and not self._implements_state():
             raise ValueError(
                 f"state_key='state' needs env.state(), which {type(base).__name__} does not "
@@ -328,6 +330,38 @@ class EnvAdapter:
             for key, label in zip(self._keys, labels, strict=True)
         ]
         self.sparse = True
+
+    def sparse_joint_states(self) -> np.ndarray:
+        """The joint state of each row of sparse tables keyed by the world's joint pose
+        (``keyed_by="model"``, `sparse_keys`), in row order: the compiled backend's numbering."""
+        key = self._keys[0]
+        if self.keyed_by != "model" or not isinstance(key, _HashedKey):
+            raise ValueError("sparse_joint_states needs sparse tables keyed by the joint pose")
+        if not key.index:
+            return np.zeros(0, dtype=np.int64)
+        poses = np.array(
+            [
+                np.frombuffer(raw, dtype=np.dtype(kind)).reshape(shape)
+                for kind, shape, raw in key.index
+            ]
+        )
+        return self._joint_states(poses)
+
+    def _joint_states(self, poses: np.ndarray) -> np.ndarray:
+        assert self.counts is not None  # keyed by the joint pose of a topo_nav world
+        sizes = [int(c) for c in self.counts.pose_counts]
+        strides = np.cumprod([1] + sizes[::-1])[-2::-1].astype(np.int64)
+        return poses.astype(np.int64).reshape(len(poses), -1) @ strides
+
+    def number_joint_states(self, states: np.ndarray) -> None:
+        """Number joint states `states[n:]` (n: the states numbered so far) after the others,
+        as their observations would be: the rows the compiled backend added to sparse tables."""
+        key = self._keys[0]
+        if self.keyed_by != "model" or not isinstance(key, _HashedKey):
+            raise ValueError("number_joint_states needs sparse tables keyed by the joint pose")
+        observe = self.base.observation_of
+        for state in np.asarray(states[len(key.index) :]).tolist():
+            key(observe(state))
 
     def _check_integer_observations(self) -> None:
         """Warn when keys are hashed from spaces that are not integer-valued (continuous
@@ -363,12 +397,12 @@ class EnvAdapter:
         )
 
     def _bare_world(self) -> bool:
-        model = self.model
-        if model is None or self.env is not self.base:
+        counts = self.counts
+        if counts is None or self.env is not self.base or not hasattr(self.base, "joint_state"):
             return False
         for a in self.agents:
             values = _integer_values(self.env.observation_space(a))
-            if values is None or not np.array_equal(values[1], model.pose_counts):
+            if values is None or not np.array_equal(values[1], counts.pose_counts):
                 return False
         return True
 
@@ -396,9 +430,9 @@ class EnvAdapter:
     def _make_keys(self) -> list:
         """One key function per agent ("observation") or one for the team (the others)."""
         if self.keyed_by == "model":
-            model = self.model
-            assert model is not None  # keyed_by "model" means an exact model (`_bare_world`)
-            return [_DenseKey(np.zeros(model.num_robots), np.array(model.pose_counts))]
+            counts = self.counts
+            assert counts is not None  # keyed_by "model" means a topo_nav world (`_bare_world`)
+            return [_DenseKey(np.zeros(counts.num_robots), np.array(counts.pose_counts))]
         if self.keyed_by == "state_fn":
             return [self._hashed("the state_fn values")]
         if self.keyed_by == "state":
@@ -434,9 +468,13 @@ class EnvAdapter:
     def key_is_joint_pose(self) -> bool:
         """Whether every learner's key is the exact model's index of the joint pose its robot
         observes (bare topo_nav worlds, and wrappers whose agents observe a joint pose)."""
-        if self.model is None or self.keyed_by not in ("model", "observation", "joint_observation"):
+        if self.counts is None or self.keyed_by not in (
+            "model",
+            "observation",
+            "joint_observation",
+        ):
             return False
-        counts = [int(c) for c in self.model.pose_counts]
+        counts = [int(c) for c in self.counts.pose_counts]
         for key in self._keys:
             single = key.single if isinstance(key, _SharedKey) else key
             if not isinstance(single, _DenseKey) or single.sizes != counts or any(single.low):

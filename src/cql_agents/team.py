@@ -212,31 +212,27 @@ class TabularTeam:
         self.seed = seed if number is None else number  # saved as the JSON integer `load` takes
         seeds = np.random.SeedSequence(self.seed).spawn(1 + 2 * len(self.adapter.agents))
         self.env_seed = int(seeds[0].generate_state(1)[0])
-        self.learners = [
+        self.compiled: Any = None  # the numba backend's arrays while they are the current tables
+        self._learners = [
             self._make_learner(k, np.random.default_rng(seeds[1 + 2 * k]))
             for k in range(1 if self.central else len(self.adapter.agents))
         ]
-        rows = [self.adapter.num_states(k) or 0 for k in range(len(self.learners))]
+        rows = [self.adapter.num_states(k) or 0 for k in range(len(self._learners))]
         tables = self.config.tables
         if tables == "auto":  # sparse when dense rows would not fit but a visited state does
-            budget, one = self.max_table_bytes, [1] * len(self.learners)
+            budget, one = self.max_table_bytes, [1] * len(self._learners)
             too_big = self._table_bytes(rows) > budget and self._table_bytes(one) <= budget
             tables = "sparse" if too_big else "dense"
         if tables == "sparse":
             self.adapter.sparse_keys()
-            rows = [0] * len(self.learners)
+            rows = [0] * len(self._learners)
         self.config = replace(self.config, tables=tables)  # saved as decided
-        if backend == "numba" and self.adapter.sparse:
-            raise ValueError(
-                "backend='numba' needs dense tables (tables='dense', within max_table_bytes); "
-                "sparse tables (the states visited only) run on backend='python'"
-            )
         self._check_table_bytes(rows)
-        for learner, count in zip(self.learners, rows, strict=True):
+        for learner, count in zip(self._learners, rows, strict=True):
             learner.ensure_states(count)
         self.predict_streams = [
             UniformStream(np.random.default_rng(seeds[2 + 2 * k]))
-            for k in range(len(self.learners))
+            for k in range(len(self._learners))
         ]
         self.num_timesteps = 0
         self.logger = Logger()
@@ -246,6 +242,15 @@ class TabularTeam:
     def hyperparameters(self) -> dict[str, Any]:
         """The seed and the config's fields (what `save` writes and `load` passes back)."""
         return {"seed": self.seed, **asdict(self.config)}
+
+    @property
+    def learners(self) -> list[TabularLearner]:
+        """The robots' learners (CentralQ: the one controller). After compiled learning their
+        tables are loaded from the kernel's arrays (``compiled``) on first read."""
+        if self.compiled is not None:
+            compiled, self.compiled = self.compiled, None
+            compiled.write_back()
+        return self._learners
 
     def _make_learner(self, k: int, rng: np.random.Generator) -> TabularLearner:
         """Learner `k` with no state yet (`__init__` checks the tables' size, then grows them)."""
@@ -295,9 +300,20 @@ class TabularTeam:
     def _table_bytes(self, rows: list[int]) -> int:
         """Bytes of the learners' tables with ``rows[k]`` states for learner k and full replay
         buffers."""
-        per_state = [learner.state_bytes() for learner in self.learners]
-        buffers = sum(learner.buffer_bytes() for learner in self.learners)
+        per_state = [learner.state_bytes() for learner in self._learners]
+        buffers = sum(learner.buffer_bytes() for learner in self._learners)
         return sum(n * size for n, size in zip(rows, per_state, strict=True)) + buffers
+
+    def table_rows_within_budget(self, rows: int, minimum: int) -> int:
+        """The most rows up to `rows` that every learner's tables may hold within
+        ``max_table_bytes`` (sparse tables growing), at least `minimum` (else the error of
+        `_check_table_bytes`)."""
+        per_state = sum(learner.state_bytes() for learner in self._learners)
+        buffers = sum(learner.buffer_bytes() for learner in self._learners)
+        fitting = (self.max_table_bytes - buffers) // max(per_state, 1)
+        if fitting < minimum:
+            self._check_table_bytes([minimum] * len(self._learners))
+        return int(max(minimum, min(rows, fitting)))
 
     def _check_table_bytes(self, rows: list[int]) -> None:
         """ValueError with the estimate when the learners' tables (`_table_bytes`) would take
@@ -305,8 +321,8 @@ class TabularTeam:
         total = self._table_bytes(rows)
         if total <= self.max_table_bytes:
             return
-        per_state = [learner.state_bytes() for learner in self.learners]
-        buffers = sum(learner.buffer_bytes() for learner in self.learners)
+        per_state = [learner.state_bytes() for learner in self._learners]
+        buffers = sum(learner.buffer_bytes() for learner in self._learners)
         parts = [
             f"{n:,} states x {size:,} bytes for robot {k}"
             for k, (n, size) in enumerate(zip(rows, per_state, strict=True))
@@ -668,14 +684,19 @@ class TabularTeam:
             "hyperparameters": self.hyperparameters,
             "signature": self.adapter.signature(),
             "num_timesteps": self.num_timesteps,
-            "streams": [learner.stream.get_state() for learner in self.learners],
+            "streams": (
+                self.compiled.stream_states()
+                if self.compiled is not None
+                else [learner.stream.get_state() for learner in self._learners]
+            ),
             "predict_streams": [stream.get_state() for stream in self.predict_streams],
             "logger": self.logger.records,
             "state_keys": self.adapter.key_tables(),
         }
         arrays = {"meta": np.array(json.dumps(meta, default=_json_default))}
-        for k, learner in enumerate(self.learners):
-            for name, table in learner.tables().items():
+        for k, learner in enumerate(self._learners):
+            tables = self.compiled.tables(k) if self.compiled is not None else learner.tables()
+            for name, table in tables.items():
                 arrays[f"robot{k}/{name}"] = table
         with open(path, "wb") as handle:
             # mypy matches **arrays against savez_compressed's `allow_pickle: bool` keyword; the

@@ -167,7 +167,9 @@ def test_env_without_exact_model_is_refused():
             return super().__getattribute__(name)
 
     model = CQL(NoModel(size=2), seed=0, backend="numba")
-    with pytest.raises(ValueError, match=r"exact tabular model \(env.model and env.joint_state"):
+    with pytest.raises(
+        ValueError, match=r"topo_nav world \(env.joint_counts\(\) and env.joint_state"
+    ):
         model.learn(10)
     with pytest.raises(ValueError, match="state_fn"):
         CQL(WORLDS["grid2"](), seed=0, backend="numba", state_fn=lambda env: 0).learn(10)
@@ -179,7 +181,7 @@ def test_wrapped_world_is_refused():
     from pettingzoo.utils import BaseParallelWrapper
 
     model = CQL(BaseParallelWrapper(WORLDS["grid2"]()), seed=0, backend="numba")
-    with pytest.raises(ValueError, match="exact tabular model.*wraps or replaces a TeamNavEnv"):
+    with pytest.raises(ValueError, match="topo_nav world.*wraps or replaces a TeamNavEnv"):
         model.learn(10)
 
 
@@ -208,7 +210,7 @@ def test_counts_near_int32_and_beyond_the_schedule_tables(cls):
     """Counts that a call could push past int32 switch the kernel to int64 (and every schedule
     then takes the ``pow`` path): still the Python results; ordinary counts are int32."""
     from cql_agents.fast import loop
-    from cql_agents.fast.state import pack
+    from cql_agents.fast.state import CompiledTables
 
     def make(backend):
         team = cls(WORLDS["grid2"](), seed=4, backend=backend)
@@ -220,8 +222,8 @@ def test_counts_near_int32_and_beyond_the_schedule_tables(cls):
         return team
 
     algo = loop.CQL if cls is CQL else loop.INDEPENDENT_Q
-    assert pack(cls(WORLDS["grid2"](), seed=4), algo, 10_000)[0].n_s.dtype == np.int32
-    assert pack(make("python"), algo, 10_000)[0].n_s.dtype == np.int64
+    assert CompiledTables(cls(WORLDS["grid2"](), seed=4), algo, 10_000).arrays.n_s.dtype == np.int32
+    assert CompiledTables(make("python"), algo, 10_000).arrays.n_s.dtype == np.int64
     python = make("python").learn(10_000, log_interval=500)
     numba = make("numba").learn(10_000, log_interval=500)
     assert max(python.learners[0].n_s) > 2**31

@@ -86,6 +86,7 @@ B_POS, B_LEN, B_JOINT, B_COUNT, B_MLS, B_ERROR = 0, 1, 2, 3, 4, 5
 NUM_BINTS = 6
 # bits of an outcome's flags (see state.env_tables)
 F_COLLISION, F_TERMINAL = 1, 2
+HASH_MULTIPLIER = -7046029254386353131  # 0x9E3779B97F4A7C15 as an int64: Fibonacci hashing
 PREFETCH_LINES = 8  # at most this many cache lines of one table a step
 # rows of Hyper.schedules: value at visit count n, computed by Python (see state.py)
 S_EXPLORE, S_TEMPERATURE, S_STEP, S_EPSILON = 0, 1, 2, 3
@@ -226,6 +227,18 @@ class Ring(NamedTuple):
     terminated: np.ndarray
 
 
+class Keys(NamedTuple):
+    """Sparse tables (``TabularTeam(tables="sparse")``): the learners' rows are numbered in order
+    of first sight of their joint state, as the adapter's hashed keys number them; ``on`` False
+    (dense tables): the row is the joint state itself."""
+
+    on: bool
+    slots: np.ndarray  # int64 [2 ** b]: 1 + the row whose state hashes there (0: empty)
+    states: np.ndarray  # int64 [capacity]: each row's joint state
+    count: np.ndarray  # int64 [1]: rows held
+    q_init: float  # a new row's Q-values
+
+
 class Learners(NamedTuple):
     """The learners' tables (`state.pack`): per-state records and per-robot arrays."""
 
@@ -238,6 +251,7 @@ class Learners(NamedTuple):
     explored: np.ndarray  # [r]: the last decision explored
     ring: Ring
     counters: np.ndarray  # [r] = (added, replayed)
+    keys: Keys
 
 
 class Layout(NamedTuple):
@@ -455,6 +469,68 @@ def _env_reset(env, belief):
         _belief_reset(s, belief)
 
 
+# ---------------------------------------------------------------------- sparse rows
+@njit(cache=True, _nrt=False)
+def _slot(keys, state):
+    """The slot of joint state `state` in ``keys.slots``: its own, or the empty one where it
+    goes (open addressing, linear probing; the table is never more than half full)."""
+    slots, states = keys.slots, keys.states
+    mask = slots.shape[0] - 1
+    i = ((np.int64(state) * np.int64(HASH_MULTIPLIER)) >> 24) & mask
+    while slots[i] != 0 and states[slots[i] - 1] != state:
+        i = (i + 1) & mask
+    return i
+
+
+@njit(cache=True, _nrt=False)
+def _row(state, keys):
+    """The learners' row of joint state `state`: the state itself with dense tables, else its
+    number, -1 when never seen (`predict`'s ``UNSEEN``)."""
+    if not keys.on:
+        return np.int64(state)
+    return keys.slots[_slot(keys, state)] - 1
+
+
+@njit(cache=True, _nrt=False)
+def rehash(keys):
+    """Fill ``keys.slots`` (zeroed) from the rows' states (after the tables grew)."""
+    for row in range(keys.count[0]):
+        keys.slots[_slot(keys, keys.states[row])] = row + 1
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _numbered(state, hyper, learners, layout):
+    """The row of joint state `state`, numbered when first seen (`EnvAdapter.keys`, then
+    `TabularTeam._grow`): the new row initialised as `TabularLearner.ensure_states` does, for
+    CQL with its global minimum count moved to 0. The caller leaves room for it (`run`)."""
+    keys = learners.keys
+    if not keys.on:
+        return np.int64(state)
+    i = _slot(keys, state)
+    if keys.slots[i] != 0:
+        return keys.slots[i] - 1
+    row = keys.count[0]
+    keys.count[0] = row + 1
+    keys.slots[i] = row + 1
+    keys.states[row] = state
+    q, n_sa, n_s, gmin = learners.q, learners.n_sa, learners.n_s, learners.gmin
+    for r in range(q.shape[1]):
+        width = layout.width[r]
+        for a in range(width):
+            q[row, r, a] = keys.q_init
+            n_sa[row, r, a] = 0
+        n_s[row, r] = 0
+        if hyper.algo == CQL:
+            learners.hist[row, r, 0] = 0
+            learners.hist[row, r, 1] = 0
+            if gmin[r, 0] > 0:
+                gmin[r, 0], gmin[r, 1] = 0, 0
+            gmin[r, 1] += width
+        elif hyper.algo == DISTRIBUTED_Q:
+            learners.policy[row, r] = -1
+    return row
+
+
 # ---------------------------------------------------------------------- the learners' decisions
 @njit(cache=True, _nrt=False)
 def _own_values(r, s, algo, q, layout, vals):
@@ -617,7 +693,8 @@ def _biased_play(r, s, eps, respond, hyper, learners, layout, streams, scratch):
 
 @njit(cache=True, _nrt=False, inline="always")
 def _decide(r, s, explore, hyper, learners, layout, streams, scratch):
-    """`TabularLearner.act(s, None, explore)`: (own action or -1 if out of draws, explored).
+    """`TabularLearner.act(s, None, explore)`: (own action or -1 if out of draws, explored);
+    `s` -1: a state the tables do not hold.
 
     ``explore=False`` is `predict`'s decision: no exploration draw, and CQL's states with too
     little history play greedily instead of exploring.
@@ -625,6 +702,11 @@ def _decide(r, s, explore, hyper, learners, layout, streams, scratch):
     algo, sched = hyper.algo, hyper.schedules
     q, n_sa, policy, width = learners.q, learners.n_sa, learners.policy, layout.width
     buf, pos, vals, best = streams.buf, streams.pos, scratch.vals, scratch.best
+    if s < 0:  # `TabularLearner.unseen_action` (predict only): uniform, one draw
+        u = _take(r, buf, pos)
+        if u < 0.0:
+            return -1, False
+        return np.int64(u * layout.num_own[r]), False
     visits = learners.n_s[s, r]
     boltz = False
     if explore:
@@ -789,7 +871,7 @@ def _replay(r, s, joint, reward, s2, terminated, hyper, learners, layout):
 
 
 @njit(cache=True, _nrt=False, inline="always")
-def _global_min_observe(r, s, c, n_sa, gmin, width):
+def _global_min_observe(r, s, c, n_sa, gmin, width, held):
     """`CoordinatedQLearner.observe`'s global minimum count (``gmin[r] = [minimum, entries at
     it]``), before ``n_sa[s, r, c]`` grows: when its last entry leaves the minimum, rescan."""
     if n_sa[s, r, c] != gmin[r, 0]:
@@ -798,7 +880,7 @@ def _global_min_observe(r, s, c, n_sa, gmin, width):
     if gmin[r, 1] == 0:
         n_sa[s, r, c] += 1
         low, count = n_sa[0, r, 0], 0
-        for x in range(n_sa.shape[0]):
+        for x in range(held):
             for a in range(width):
                 v = n_sa[x, r, a]
                 if v < low:
@@ -872,7 +954,9 @@ def _observe(r, s, joint, reward, s2, terminated, hyper, learners, layout, strea
         return
     q, n_sa = learners.q, learners.n_sa
     if algo == CQL and hyper.epsilon_global:
-        _global_min_observe(r, s, c, n_sa, learners.gmin, width)
+        keys = learners.keys
+        held = keys.count[0] if keys.on else n_sa.shape[0]
+        _global_min_observe(r, s, c, n_sa, learners.gmin, width, held)
     n_sa[s, r, c] += 1
     learners.n_s[s, r] += 1
     _learn(hyper, q, n_sa, r, s, c, reward, s2, terminated, width)
@@ -1183,14 +1267,17 @@ def run(n_steps, hyper, env, belief, streams, learners, layout, progress, scratc
     ``belief.state.ints[B_ERROR]`` set.
     """
     acc, facc, optimal = progress.acc, progress.facc, progress.optimal
-    q, ints, bints = learners.q, env.ints, belief.state.ints
+    q, ints, bints, keys = learners.q, env.ints, belief.state.ints, learners.keys
     head_cdf, num_joint = env.tables.head.cdf, env.num_joint
     num_robots = q.shape[1]
     rows = 0
     done = 0
+    s = ints[E_STATE]
+    # (a state is numbered when observed: a caller's reset() just before leaves it to us)
+    key = bints[B_MLS] if belief.on else _numbered(s, hyper, learners, layout)
     while done < n_steps:
-        s = ints[E_STATE]
-        key = bints[B_MLS] if belief.on else s
+        if keys.on and keys.count[0] + 2 > keys.states.shape[0]:
+            break  # a step numbers at most two states (the next and a reset's): grow first
         joint = _decide_team(
             s, key, True, hyper.speculate, hyper, env, learners, layout, streams, scratch
         )
@@ -1202,6 +1289,7 @@ def run(n_steps, hyper, env, belief, streams, learners, layout, progress, scratc
         if not ok:
             ints[E_STATE] = s2
             break
+        key2 = _numbered(key2, hyper, learners, layout)
         # what the next step reads, requested now: key2's record, s2's first outcomes and
         # optimal row
         _prefetch_record(q, key2)
@@ -1231,6 +1319,9 @@ def run(n_steps, hyper, env, belief, streams, learners, layout, progress, scratc
             acc[A_TOTAL_EPISODES] += 1
             facc[G_EPISODE_RETURN] = 0.0
             _env_reset(env, belief)
+            s2 = ints[E_STATE]
+            key2 = bints[B_MLS] if belief.on else _numbered(s2, hyper, learners, layout)
+        s, key = s2, key2
         if acc[A_TIMESTEPS] % progress.log_interval == 0:
             for i in range(NUM_ACC):
                 progress.irows[rows, i] = acc[i]
@@ -1263,7 +1354,7 @@ def evaluate(episodes, hyper, env, belief, streams, learners, layout, scratch, r
         collisions, length, terminated = 0, 0, False
         while True:
             s = ints[E_STATE]
-            key = bints[B_MLS] if belief.on else s
+            key = bints[B_MLS] if belief.on else _row(s, learners.keys)
             joint = _decide_team(
                 s, key, False, SPECULATE_NONE, hyper, env, learners, layout, streams, scratch
             )

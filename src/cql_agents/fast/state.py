@@ -58,6 +58,7 @@ SCHEDULE_SIZE = 4096  # visit counts whose schedule values the kernel looks up i
 # action's +15%; IndependentQ none (after the first robot's choice: +-0, every one's: -30%)
 SPECULATE = {loop.CQL: loop.SPECULATE_LAST, loop.CENTRAL_Q: loop.SPECULATE_ALL}
 RECORD_ALIGN = 64  # bytes: state records start on a cache line
+SPARSE_ROWS = 1024  # the rows sparse tables first get (then doubled as needed)
 
 
 @functools.lru_cache(maxsize=16)
@@ -162,8 +163,8 @@ def check_env(team) -> tuple[Any, Any]:
 
     adapter, env = team.adapter, team.adapter.env
     need = (
-        "backend='numba' needs an env exposing an exact tabular model (env.model and "
-        "env.joint_state, as every topo_nav world does)"
+        "backend='numba' needs a topo_nav world (env.joint_counts() and env.joint_state, its "
+        "per-robot motion and reward rule)"
     )
     if isinstance(env, BeliefStateWrapper):
         world, wrapper = env.env, env
@@ -190,7 +191,8 @@ def check_env(team) -> tuple[Any, Any]:
                 f"observed joint pose; this one has {'; '.join(problems)}; use backend='python'"
             )
     else:
-        missing = [name for name in ("model", "joint_state") if not hasattr(env, name)]
+        # (not hasattr(env, "model"): that would build the model)
+        missing = [name for name in ("joint_counts", "joint_state") if not hasattr(env, name)]
         if adapter.keyed_by == "state_fn":
             raise ValueError(
                 f"{need}: a state_fn replaces the model's state key; use backend='python'"
@@ -200,7 +202,7 @@ def check_env(team) -> tuple[Any, Any]:
             raise ValueError(f"{need}: {why}; use backend='python'")
         if not isinstance(env, TeamNavEnv):
             raise ValueError(
-                f"{need} and is simulated from that model, so it must be the world itself (or "
+                f"{need} and is simulated from its own tables, so it must be the world itself (or "
                 f"BeliefStateWrapper(world, output='mls')): {type(env).__name__} wraps or "
                 "replaces a TeamNavEnv and may change its observations or randomness; use "
                 "backend='python'"
@@ -363,7 +365,7 @@ def _schedules(team) -> tuple[PowerDecay, PowerDecay, StepSize]:
 
 
 def _algorithm(team) -> int:
-    kind = type(team.learners[0])
+    kind = type(_robots(team)[0])
     code = ALGORITHM_CODES.get(kind)
     if code is None:
         raise NotImplementedError(
@@ -411,60 +413,204 @@ def state_records(num_states: int, num_robots: int, width: int, m: int, counts, 
     return views["q"], views["n_sa"], views["n_s"], views["hist"]
 
 
-def pack(
-    team, algo: int, total_timesteps: int = 0, replay: bool = True
-) -> tuple[loop.Learners, loop.Layout, loop.Streams]:
-    """The learners' tables, histories, counters and streams as per-state records and
-    stacked per-robot arrays (without `replay`, stubs for the replay rings)."""
-    learners = team.learners
-    with _gc_paused():
-        tables = [learner.tables() for learner in learners]
-    num_robots = len(learners)
-    num_states = tables[0]["q"].shape[0]
-    width = np.array([t["q"].shape[1] for t in tables], dtype=np.int64)
-    max_width = int(width.max())
-    num_joint = learners[0].num_joint
-    # a count grows by at most one a step: int32 unless this call could overflow it
-    largest = max(int(t[key].max(initial=0)) for t in tables for key in ("n_sa", "n_s"))
-    counts = np.int32 if largest + total_timesteps < 2**31 else np.int64
-    m = learners[0].m if algo == loop.CQL else 1
-    history = _small_int(max(m, num_joint - 1)) if algo == loop.CQL else None
-    q, n_sa, n_s, hist = state_records(num_states, num_robots, max_width, m, counts, history)
-    policy = np.full((num_states, num_robots), -1, dtype=np.int64)
-    gmin = np.zeros((num_robots, 2), dtype=np.int64)
-    for r, t in enumerate(tables):
-        q[:, r, : width[r]] = t["q"]
-        n_sa[:, r, : width[r]] = t["n_sa"]
-        n_s[:, r] = t["n_s"]
-        if "history" in t:
-            hist[:, r, 2:] = t["history"]
-            hist[:, r, 1] = (t["history"] >= 0).sum(axis=1)
-            gmin[r] = t["global_min"]
-        if "policy" in t:
-            policy[:, r] = t["policy"]
-    ring, counters = _replay_arrays(learners, tables, total_timesteps if replay else None)
-    arrays = loop.Learners(
-        q=q,
-        n_sa=n_sa,
-        n_s=n_s,
-        hist=hist,
-        policy=policy,
-        gmin=gmin,
-        explored=np.array([learner.explored for learner in learners], dtype=np.bool_),
-        ring=ring,
-        counters=counters,
+def _robots(team) -> list:
+    """The team's learner objects, without loading the compiled tables into them (reading
+    `TabularTeam.learners` would)."""
+    compiled = team.compiled
+    return compiled.robots if compiled is not None else team.learners
+
+
+class CompiledTables:
+    """A team's learners as the kernel's arrays: the per-state records, the replay rings, the
+    streams, and with sparse tables the rows' joint states (`loop.Keys`).
+
+    The team keeps them (``TabularTeam.compiled``) from one compiled call to the next, so that
+    learning in chunks and compiled evaluation never convert the tables to Python lists (with 4
+    robots that would cost minutes and gigabytes per call); while they are kept they are the
+    current tables, and reading ``team.learners`` loads them into the Python learners first
+    (`write_back`)."""
+
+    def __init__(
+        self, team, algo: int, total_timesteps: int, replay: bool = True, rows: int = 0
+    ) -> None:
+        robots = _robots(team)
+        previous = team.compiled
+        with _gc_paused():
+            tables = [
+                previous.tables(r) if previous is not None else learner.tables()
+                for r, learner in enumerate(robots)
+            ]
+        self.team, self.robots, self.algo = team, robots, algo
+        num_robots, held = len(robots), len(tables[0]["q"])
+        width = np.array([t["q"].shape[1] for t in tables], dtype=np.int64)
+        num_joint = robots[0].num_joint
+        # a count grows by at most one a step: int32 unless it could overflow before `bound`
+        largest = max(int(t[key].max(initial=0)) for t in tables for key in ("n_sa", "n_s"))
+        counts = np.int32 if largest + total_timesteps < 2**31 else np.int64
+        self.count_bound = 2**31 if counts is np.int32 else 2**63
+        self.largest, self.steps_at_pack = largest, team.num_timesteps
+        m = robots[0].m if algo == loop.CQL else 1
+        history = _small_int(max(m, num_joint - 1)) if algo == loop.CQL else None
+        capacity = max(held, rows)
+        if team.adapter.sparse:  # room to grow into (`_reserve_rows` grows it further)
+            capacity = max(capacity, held + 3, min(SPARSE_ROWS, team.adapter.max_states + 3))
+            if previous is not None:
+                capacity = max(capacity, len(previous.arrays.keys.states))
+            capacity = team.table_rows_within_budget(capacity, held + 3)
+        q, n_sa, n_s, hist = state_records(
+            capacity, num_robots, int(width.max()), m, counts, history
+        )
+        policy = np.full((capacity, num_robots), -1, dtype=np.int64)
+        gmin = np.zeros((num_robots, 2), dtype=np.int64)
+        for r, t in enumerate(tables):
+            q[:held, r, : width[r]] = t["q"]
+            n_sa[:held, r, : width[r]] = t["n_sa"]
+            n_s[:held, r] = t["n_s"]
+            if "history" in t:
+                hist[:held, r, 2:] = t["history"]
+                hist[:held, r, 1] = (t["history"] >= 0).sum(axis=1)
+                gmin[r] = t["global_min"]
+            if "policy" in t:
+                policy[:held, r] = t["policy"]
+        ring, counters = _replay_arrays(robots, tables, total_timesteps if replay else None)
+        if previous is not None:
+            keys = _grown_keys(previous.arrays.keys, capacity)
+            explored = previous.arrays.explored
+        else:
+            keys = _keys(team, capacity)
+            explored = np.array([learner.explored for learner in robots], dtype=np.bool_)
+        self.arrays = loop.Learners(
+            q=q,
+            n_sa=n_sa,
+            n_s=n_s,
+            hist=hist,
+            policy=policy,
+            gmin=gmin,
+            explored=explored,
+            ring=ring,
+            counters=counters,
+            keys=keys,
+        )
+        self.layout = loop.Layout(
+            own=np.array([list(learner.own) for learner in robots], dtype=np.int64),
+            rest=np.array([list(learner.rest) for learner in robots], dtype=np.int64),
+            stride=np.array([learner.stride for learner in robots], dtype=np.int64),
+            num_own=np.array([learner.num_own for learner in robots], dtype=np.int64),
+            width=width,
+            team_strides=np.array(team.adapter.strides, dtype=np.int64),
+        )
+        if previous is not None:
+            self.streams = previous.streams
+        else:
+            k = robots[0].k if algo == loop.CQL else 1
+            self.streams = stream_arrays([learner.stream for learner in robots], k)
+
+    @property
+    def rows(self) -> int:
+        """The states the tables hold."""
+        keys = self.arrays.keys
+        return int(keys.count[0]) if keys.on else len(self.arrays.q)
+
+    def fits(self, total_timesteps: int) -> bool:
+        """Whether the counts' integer type and the replay rings take `total_timesteps` more
+        steps (else the tables are packed again, wider)."""
+        largest = self.largest + self.team.num_timesteps - self.steps_at_pack
+        if largest + total_timesteps >= self.count_bound:
+            return False
+        if not self.robots[0].replay:
+            return True
+        added = int(self.arrays.counters[:, 0].max())
+        room = self.arrays.ring.s.shape[1]
+        return room >= min(self.robots[0].buffer.capacity, added + total_timesteps)
+
+    def tables(self, r: int) -> dict[str, np.ndarray]:
+        """Robot r's tables as `TabularLearner.tables()` gives them (views where possible)."""
+        arrays, rows = self.arrays, self.rows
+        w = int(self.layout.width[r])
+        tables = {
+            "q": arrays.q[:rows, r, :w],
+            "n_sa": arrays.n_sa[:rows, r, :w].astype(np.int64),
+            "n_s": arrays.n_s[:rows, r].astype(np.int64),
+        }
+        if self.algo == loop.CQL:
+            hist = arrays.hist[:rows, r].astype(np.int64)
+            m = hist.shape[1] - 2
+            start, length = hist[:, :1], hist[:, 1:2]
+            ordered = np.take_along_axis(hist[:, 2:], (start + np.arange(m)) % m, axis=1)
+            ordered[np.arange(m) >= length] = -1
+            tables["history"] = ordered
+            tables["global_min"] = arrays.gmin[r].copy()
+        if self.algo == loop.DISTRIBUTED_Q:
+            tables["policy"] = arrays.policy[:rows, r]
+        if self.robots[r].replay:
+            counters = arrays.counters[r]
+            held = min(int(counters[0]), arrays.ring.s.shape[1])
+            for buffer, name in zip(arrays.ring, COLUMNS, strict=True):
+                tables[f"replay_{name}"] = buffer[r, :held]
+            tables["replay_counters"] = counters.copy()
+        return tables
+
+    def stream_states(self) -> list[dict]:
+        """The robots' streams as `UniformStream.get_state()` gives them."""
+        return [
+            {"bit_generator": rng.bit_generator.state, "rest": row[pos:length].tolist()}
+            for rng, (pos, length), row in zip(
+                self.streams.rngs, self.streams.pos, self.streams.buf, strict=True
+            )
+        ]
+
+    def number_new_rows(self) -> None:
+        """Number, in the team's state keys, the rows the kernel added (sparse tables)."""
+        keys = self.arrays.keys
+        if keys.on:
+            self.team.adapter.number_joint_states(keys.states[: keys.count[0]])
+
+    def write_back(self) -> None:
+        """Load the tables, streams and flags into the Python learners."""
+        self.number_new_rows()
+        for r, learner in enumerate(self.robots):
+            with _gc_paused():  # the new tables are many small lists: no collection per thousand
+                learner.load_tables(self.tables(r))
+            learner.explored = bool(self.arrays.explored[r])
+        _set_streams([learner.stream for learner in self.robots], self.streams)
+
+
+def _keys(team, capacity: int) -> loop.Keys:
+    """`loop.Keys` of a team's tables: with sparse tables the rows' joint states, hashed."""
+    adapter = team.adapter
+    if not adapter.sparse:
+        stub = np.zeros(1, dtype=np.int64)
+        return loop.Keys(False, stub, stub, np.array([capacity], dtype=np.int64), 0.0)
+    states = adapter.sparse_joint_states()
+    keys = _empty_keys(capacity, float(team.config.q_init))
+    keys.states[: len(states)] = states
+    keys.count[0] = len(states)
+    loop.rehash(keys)
+    return keys
+
+
+def _empty_keys(capacity: int, q_init: float) -> loop.Keys:
+    size = 1 << max(4, (2 * capacity - 1).bit_length())  # at most half full
+    return loop.Keys(
+        True,
+        np.zeros(size, dtype=np.int64),
+        np.zeros(capacity, dtype=np.int64),
+        np.zeros(1, dtype=np.int64),
+        q_init,
     )
-    layout = loop.Layout(
-        own=np.array([list(learner.own) for learner in learners], dtype=np.int64),
-        rest=np.array([list(learner.rest) for learner in learners], dtype=np.int64),
-        stride=np.array([learner.stride for learner in learners], dtype=np.int64),
-        num_own=np.array([learner.num_own for learner in learners], dtype=np.int64),
-        width=width,
-        team_strides=np.array(team.adapter.strides, dtype=np.int64),
-    )
-    k = learners[0].k if algo == loop.CQL else 1
-    streams = stream_arrays([learner.stream for learner in learners], k)
-    return arrays, layout, streams
+
+
+def _grown_keys(keys: loop.Keys, capacity: int) -> loop.Keys:
+    if not keys.on:
+        return keys
+    if capacity <= len(keys.states):
+        return keys
+    grown = _empty_keys(capacity, keys.q_init)
+    count = int(keys.count[0])
+    grown.states[:count] = keys.states[:count]
+    grown.count[0] = count
+    loop.rehash(grown)
+    return grown
 
 
 def stream_arrays(streams, k: int = 1) -> loop.Streams:
@@ -507,41 +653,6 @@ def _replay_arrays(learners, tables, total_timesteps: int | None) -> tuple[loop.
     return ring, counters
 
 
-def unpack(
-    team, algo: int, arrays: loop.Learners, layout: loop.Layout, streams: loop.Streams
-) -> None:
-    """Write the kernel's arrays back into the learners' Python tables and streams."""
-    ordered = None
-    if algo == loop.CQL:
-        hist = arrays.hist.astype(np.int64)
-        m = hist.shape[2] - 2
-        start, length = hist[..., :1], hist[..., 1:2]
-        ordered = np.take_along_axis(hist[..., 2:], (start + np.arange(m)) % m, axis=2)
-        ordered[np.arange(m) >= length] = -1
-    for r, learner in enumerate(team.learners):
-        w = int(layout.width[r])
-        tables = {
-            "q": arrays.q[:, r, :w],
-            "n_sa": arrays.n_sa[:, r, :w],
-            "n_s": arrays.n_s[:, r],
-        }
-        if ordered is not None:
-            tables["history"] = ordered[:, r]
-            tables["global_min"] = arrays.gmin[r]
-        if algo == loop.DISTRIBUTED_Q:
-            tables["policy"] = arrays.policy[:, r]
-        if learner.replay:
-            counters = arrays.counters[r]
-            held = min(int(counters[0]), arrays.ring.s.shape[1])
-            for buffer, name in zip(arrays.ring, COLUMNS, strict=True):
-                tables[f"replay_{name}"] = buffer[r, :held]
-            tables["replay_counters"] = counters
-        with _gc_paused():  # the new tables are many small lists: no collection per thousand
-            learner.load_tables(tables)
-        learner.explored = bool(arrays.explored[r])
-    _set_streams([learner.stream for learner in team.learners], streams)
-
-
 @contextlib.contextmanager
 def _gc_paused():
     """No cyclic garbage collection inside: converting the tables allocates tens of thousands
@@ -558,7 +669,7 @@ def _gc_paused():
 def hyperparameters(team, algo: int) -> loop.Hyper:
     """The learners' hyperparameters and schedule tables as the kernel reads them."""
     explore, temperature, step = _schedules(team)
-    learner = team.learners[0]
+    learner = _robots(team)[0]
     epsilon, k, m = None, 0, 0
     if algo == loop.CQL:
         epsilon, k, m = learner.epsilon, learner.k, learner.m
@@ -625,8 +736,8 @@ def learn_compiled(
     world, wrapper = check_env(team)
     env = team.env  # the world, or the belief wrapper around it
     algo = _algorithm(team)
-    model = world.model
-    if team.training.optimal is None:
+    model = team.adapter.model  # ground truth for the metric; None over its memory budget
+    if team.training.optimal is None and model is not None:
         team.training.optimal = optimal_action_mask(model)
     if team.training.needs_reset:
         team.training.observations, team.training.infos = env.reset(seed=team.env_seed)
@@ -641,11 +752,15 @@ def learn_compiled(
         raise NotImplementedError("backend='numba' does not support action masks")
     total_timesteps, log_interval = int(total_timesteps), int(log_interval)
 
-    num_joint = team.learners[0].num_joint
-    packed = learners, layout, streams = pack(team, algo, total_timesteps)
+    num_joint = _robots(team)[0].num_joint
+    compiled = team.compiled
+    if compiled is None or not compiled.fits(total_timesteps):
+        compiled = team.compiled = CompiledTables(team, algo, total_timesteps)
     hyper = hyperparameters(team, algo)
+    if team.adapter.sparse:  # the next states' rows are not known ahead
+        hyper = hyper._replace(speculate=loop.SPECULATE_NONE)
     env_arrays = _env_arrays(world, num_joint, reset=False)
-    belief = belief_arrays(wrapper, model)
+    belief = belief_arrays(wrapper, world.model if wrapper is not None else None)
     acc = np.zeros(loop.NUM_ACC, dtype=np.int64)
     acc[loop.A_TOTAL_EPISODES] = team.training.episodes
     acc[loop.A_TIMESTEPS] = team.num_timesteps
@@ -665,26 +780,30 @@ def learn_compiled(
         facc=facc,
         irows=irows,
         frows=frows,
-        optimal=np.ascontiguousarray(team.training.optimal, dtype=np.bool_),
+        optimal=np.ascontiguousarray(
+            team.training.optimal if team.training.optimal is not None else np.zeros((1, 1)),
+            dtype=np.bool_,
+        ),
         has_optimal=team.training.optimal is not None,
         log_interval=log_interval,
         stop_at_log=callback is not None,
     )
-    work = scratch(layout, hyper, num_joint)
+    work = scratch(compiled.layout, hyper, num_joint)
     progress = ProgressLine(total_timesteps) if progress_bar else None
 
     def write_back() -> None:
-        _write_back(team, world, wrapper, algo, packed, counters, env_arrays, belief)
+        _write_back(team, compiled, world, wrapper, counters, env_arrays, belief)
 
     start = tick = time.perf_counter()
     remaining, stopped = total_timesteps, False
     try:
         while remaining > 0 and not stopped:
+            compiled = _reserve_rows(team, compiled, algo, remaining)
             first_step = int(acc[loop.A_TIMESTEPS])
             t0 = time.perf_counter()
             done, rows = loop.run(
-                min(remaining, chunk), hyper, env_arrays, belief, streams, learners, layout,
-                counters, work,
+                min(remaining, chunk), hyper, env_arrays, belief, compiled.streams,
+                compiled.arrays, compiled.layout, counters, work,
             )  # fmt: skip
             t1 = time.perf_counter()
             remaining -= done
@@ -710,8 +829,11 @@ def learn_compiled(
                 if progress:
                     progress.update(step)
                 if callback is not None:
-                    write_back()  # the callback may predict or save: give it the current tables
+                    write_back()  # the callback may predict or save: the current state
                     stopped = callback(row) is False
+                    # reading `team.learners` loaded the tables into Python: the kernel's stay
+                    # the current ones (what a callback changes in the learners is not learned)
+                    team.compiled = compiled
     finally:
         write_back()
         if progress:
@@ -755,11 +877,30 @@ def _env_write_back(world, env: loop.Env, agents) -> None:
     )
 
 
+def _reserve_rows(team, compiled: CompiledTables, algo: int, remaining: int) -> CompiledTables:
+    """`compiled`, its sparse tables grown (doubled, within ``max_states`` and the team's table
+    budget) when a kernel call could run out of rows: it numbers at most 3 states before it
+    checks (the current one, a step's next state and a reset's); the error `TabularTeam` raises
+    when neither allows the rows."""
+    keys = compiled.arrays.keys
+    count, capacity = int(keys.count[0]), len(keys.states)
+    if not keys.on or count + 3 <= capacity:
+        return compiled
+    limit = team.adapter.max_states
+    if count > limit:
+        compiled.number_new_rows()  # raises the max_states error, as the Python loop does
+    rows = team.table_rows_within_budget(min(max(2 * capacity, count + 3), limit + 3), count + 1)
+    team.compiled = CompiledTables(team, algo, remaining, rows=rows)
+    return team.compiled
+
+
 def _write_back(
-    team, world, wrapper, algo: int, packed, counters: loop.Progress, env: loop.Env, belief
+    team, compiled: CompiledTables, world, wrapper, counters: loop.Progress, env: loop.Env, belief
 ) -> None:
-    """The kernel's arrays back into the team, its learners, the world and the wrapper."""
-    unpack(team, algo, *packed)
+    """The kernel's counters and env back into the team, the world and the wrapper (the
+    learners' tables stay in ``team.compiled``), and the rows it numbered into the team's state
+    keys."""
+    compiled.number_new_rows()
     acc, facc = counters.acc, counters.facc
     team.num_timesteps = int(acc[loop.A_TIMESTEPS])
     team.training.episodes = int(acc[loop.A_TOTAL_EPISODES])
@@ -792,10 +933,11 @@ def _check_eval_env(team, env) -> tuple[Any, Any]:
             "evaluate_compiled resets the env it runs: pass another instance of the world "
             "(the team's own env holds its learning episode)"
         )
-    if not getattr(team.adapter, "key_is_joint_pose", False):
+    adapter = team.adapter
+    if not (adapter.key_is_joint_pose or (adapter.sparse and adapter.keyed_by == "model")):
         raise ValueError(
             f"evaluate_compiled needs learners keyed by the joint pose their robot observes; "
-            f"these are keyed by {team.adapter.keyed_by!r}"
+            f"these are keyed by {adapter.keyed_by!r}"
         )
     world, wrapper = env, None
     if isinstance(env, BeliefStateWrapper):
@@ -813,7 +955,7 @@ def _check_eval_env(team, env) -> tuple[Any, Any]:
         )
     if world.render_mode == "human":
         raise ValueError("evaluate_compiled cannot render; use render_mode=None")
-    mine, theirs = team.adapter.model, world.model
+    mine, theirs = adapter.counts, world.joint_counts()
     if (tuple(mine.pose_counts), tuple(mine.action_counts)) != (
         tuple(theirs.pose_counts),
         tuple(theirs.action_counts),
@@ -848,27 +990,30 @@ def evaluate_compiled(team, env, episodes: int, seed: int | None, gamma: float |
     if not isinstance(episodes, int | np.integer) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     world, wrapper = _check_eval_env(team, env)
-    model = world.model
-    gamma = model.gamma if gamma is None else gamma
+    gamma = world.gamma if gamma is None else gamma
     if not isinstance(gamma, int | float) or not 0 < gamma <= 1:
         raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
     algo = _algorithm(team)
     env.reset(seed=seed)
-    learners, layout, _ = pack(team, algo, 0, replay=False)
+    # the tables are only read: the kernel's own when the team keeps them, else packed for it
+    compiled = team.compiled or CompiledTables(team, algo, 0, replay=False)
     hyper = hyperparameters(team, algo)._replace(gamma=float(gamma))
     streams = stream_arrays(team.predict_streams, max(hyper.k, 1))
-    num_joint = team.learners[0].num_joint
+    num_joint = compiled.robots[0].num_joint
     env_arrays = _env_arrays(world, num_joint, reset=True)
-    belief = belief_arrays(wrapper, model)
+    belief = belief_arrays(wrapper, world.model if wrapper is not None else None)
+    layout = compiled.layout
     returns = np.zeros((episodes, 2))
     counts = np.zeros((episodes, 3), dtype=np.int64)
     done = loop.evaluate(
-        episodes, hyper, env_arrays, belief, streams, learners, layout,
+        episodes, hyper, env_arrays, belief, streams, compiled.arrays, layout,
         scratch(layout, hyper, num_joint), returns, counts,
     )  # fmt: skip
     _set_streams(team.predict_streams, streams)
-    for learner in team.learners:
-        learner.explored = False
+    compiled.arrays.explored[:] = False  # as after `predict`
+    if team.compiled is None:
+        for learner in compiled.robots:
+            learner.explored = False
     _env_write_back(world, env_arrays, [])
     if wrapper is not None:
         belief_write_back(wrapper, belief.state)

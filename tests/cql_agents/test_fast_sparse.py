@@ -1,0 +1,141 @@
+"""The compiled backend on sparse tables (``tables="sparse"``: rows for the visited states only,
+numbered as first seen) and the tables it keeps between calls (``team.compiled``): the same
+results as the Python loop, draw for draw, through growth, chunks, evaluation, save and load."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from equality import assert_same  # noqa: E402
+from test_fast import TIMING, snapshot  # noqa: E402
+
+from cql_agents import ALGORITHMS, CQL, CentralQ, IndependentQ, JointActionQ  # noqa: E402
+from cql_agents.fast import evaluate_compiled  # noqa: E402
+from cql_agents.metrics import evaluate  # noqa: E402
+from topo_nav_env import grid_v0, warehouse_v0  # noqa: E402
+
+
+def warehouse():
+    return warehouse_v0.parallel_env(num_robots=2)
+
+
+def untimed(meta: np.ndarray) -> dict:
+    out = json.loads(str(meta))
+    out["logger"] = [{k: v for k, v in r.items() if k not in TIMING} for r in out["logger"]]
+    return out
+
+
+def keyed(team) -> dict:
+    """A snapshot with the state numbering of the sparse tables."""
+    return {**snapshot(team), "keys": team.adapter.key_tables()}
+
+
+@pytest.mark.parametrize("name", list(ALGORITHMS))
+def test_sparse_tables_identical_to_python(name):
+    cls = ALGORITHMS[name]
+    python = cls(warehouse(), seed=11, tables="sparse").learn(20_000, log_interval=1_000)
+    numba = cls(warehouse(), seed=11, tables="sparse", backend="numba")
+    numba.learn(20_000, log_interval=1_000)
+    assert numba.compiled is not None  # the tables stayed the kernel's
+    rows = len(numba.adapter.key_tables()["hashed0"])
+    assert 100 < rows < warehouse().joint_counts().num_states  # visited states only
+    assert_same(keyed(python), keyed(numba))
+    assert numba.compiled is None  # reading the learners loaded the tables into Python
+
+
+@pytest.mark.parametrize("cls", [CQL, CentralQ, IndependentQ])
+def test_chunks_with_compiled_evaluation_between(cls):
+    """Learning in chunks with compiled evaluations between (the run loop of `topo-nav`) keeps
+    the tables in the kernel's arrays, and gives what the Python loop and `evaluate` give."""
+    python = cls(warehouse(), seed=2, tables="sparse")
+    numba = cls(warehouse(), seed=2, tables="sparse", backend="numba")
+    for chunk in range(3):
+        python.learn(7_000, log_interval=1_000)
+        numba.learn(7_000, log_interval=1_000)
+        assert numba.compiled is not None
+        expected = evaluate(python, warehouse(), episodes=20, seed=chunk, reseed=False)
+        got = evaluate_compiled(numba, warehouse(), 20, seed=chunk)
+        assert numba.compiled is not None  # evaluation read the kernel's arrays
+        assert expected.success_rate == got["success"].mean()
+        assert expected.mean_discounted_return == pytest.approx(
+            got["discounted_return"].mean(), abs=1e-12
+        )
+    assert_same(keyed(python), keyed(numba))
+
+
+def test_unseen_states_in_compiled_evaluation_act_uniformly():
+    """`predict` on a state the sparse tables do not hold draws a uniform action (one draw of
+    the predict stream), compiled as in Python; evaluation numbers no state."""
+    python = CQL(warehouse(), seed=5, tables="sparse").learn(300, log_interval=100)
+    numba = CQL(warehouse(), seed=5, tables="sparse", backend="numba").learn(300, log_interval=100)
+    held = len(numba.adapter.key_tables()["hashed0"])
+    expected = evaluate(python, warehouse(), episodes=10, seed=0, reseed=False)
+    got = evaluate_compiled(numba, warehouse(), 10, seed=0)
+    assert expected.mean_length == got["length"].mean()
+    assert expected.mean_discounted_return == pytest.approx(
+        got["discounted_return"].mean(), abs=1e-12
+    )
+    assert len(numba.adapter.key_tables()["hashed0"]) == held
+    assert_same(
+        [s.get_state() for s in python.predict_streams],
+        [s.get_state() for s in numba.predict_streams],
+    )
+
+
+def test_save_from_the_kernels_tables_loads_on_either_backend(tmp_path):
+    """`save` writes the kept arrays without loading them into Python; the file is the Python
+    run's, and learning goes on identically from it on both backends."""
+    python = JointActionQ(warehouse(), seed=3, tables="sparse").learn(8_000, log_interval=1_000)
+    numba = JointActionQ(warehouse(), seed=3, tables="sparse", backend="numba")
+    numba.learn(8_000, log_interval=1_000)
+    python.save(tmp_path / "python.npz")
+    numba.save(tmp_path / "numba.npz")
+    assert numba.compiled is not None
+    with np.load(tmp_path / "python.npz") as a, np.load(tmp_path / "numba.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for name in a.files:
+            if name == "meta":  # equal but for the log's timing columns
+                assert_same(untimed(a[name]), untimed(b[name]))
+            else:
+                assert_same(a[name].tolist(), b[name].tolist())
+    on_python = JointActionQ.load(tmp_path / "numba.npz", warehouse())
+    on_numba = JointActionQ.load(tmp_path / "python.npz", warehouse(), backend="numba")
+    on_python.learn(4_000, log_interval=1_000)
+    on_numba.learn(4_000, log_interval=1_000)
+    assert_same(keyed(on_python), keyed(on_numba))
+
+
+def test_max_states_stops_compiled_learning_as_python():
+    python = IndependentQ(warehouse(), seed=0, tables="sparse", max_states=40)
+    numba = IndependentQ(warehouse(), seed=0, tables="sparse", max_states=40, backend="numba")
+    with pytest.raises(ValueError, match="reached max_states=40") as expected:
+        python.learn(5_000)
+    with pytest.raises(ValueError, match="reached max_states=40") as got:
+        numba.learn(5_000)
+    assert str(got.value) == str(expected.value)
+
+
+def test_table_budget_stops_growth():
+    """Growing sparse tables stay within max_table_bytes: the error gives the estimate."""
+    options = {"tables": "sparse", "buffer_size": 1_000, "max_table_bytes": 200_000}
+    team = CQL(warehouse(), seed=0, backend="numba", **options)
+    with pytest.raises(ValueError, match=r"tables would take .* max_table_bytes=200,000"):
+        team.learn(50_000)
+    # (200,000 - 66,000 bytes of replay buffers) / 720 bytes a state: at most 186 states
+    assert 150 < len(team.adapter.key_tables()["hashed0"]) <= 186
+
+
+def test_three_robots_sparse_identical_to_python():
+    """A world of 3 robots (729 joint states x 64 joint actions) on sparse tables."""
+
+    def make():
+        return grid_v0.parallel_env(size=3, num_robots=3)
+
+    python = CQL(make(), seed=4, tables="sparse").learn(10_000, log_interval=1_000)
+    numba = CQL(make(), seed=4, tables="sparse", backend="numba").learn(10_000, log_interval=1_000)
+    assert_same(keyed(python), keyed(numba))
