@@ -53,10 +53,16 @@ def test_dense_tables_that_do_not_fit_are_refused_with_the_estimate():
         CQL(env, seed=0, tables="dense", max_table_bytes=2**30)
 
 
-def test_the_numba_backend_refuses_sparse_tables():
+def test_the_numba_backend_refuses_sparse_tables_under_the_belief_wrapper():
+    """Sparse tables run compiled on the bare worlds (tests/cql_agents/test_fast_sparse.py),
+    not keyed by the belief wrapper's most likely state."""
     pytest.importorskip("numba")
-    with pytest.raises(ValueError, match="needs dense tables"):
-        CQL(grid_v0.parallel_env(), seed=0, tables="sparse", backend="numba")
+    from topo_nav_env.wrappers import BeliefStateWrapper
+
+    env = BeliefStateWrapper(grid_v0.parallel_env(), sensor_noise=0.1, output="mls")
+    team = CQL(env, seed=0, tables="sparse", backend="numba")
+    with pytest.raises(ValueError, match="this one has sparse tables"):
+        team.learn(10)
 
 
 def test_bad_tables_value():

@@ -179,7 +179,9 @@ def check_env(team) -> tuple[Any, Any]:
                 "(a mis-specified filter meets readings of zero likelihood, whose restart the "
                 "compiled filter does not implement)"
             )
-        if not getattr(adapter, "key_is_joint_pose", False):
+        if adapter.sparse:
+            problems.append("sparse tables (tables='sparse': use dense tables under the wrapper)")
+        elif not getattr(adapter, "key_is_joint_pose", False):
             problems.append(
                 f"the learners are keyed by {adapter.keyed_by!r}, not by the joint pose their "
                 "robot observes (state_key='observation' or 'joint_observation')"
