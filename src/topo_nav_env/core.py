@@ -532,6 +532,12 @@ class TeamNavEnv(ParallelEnv):
         except ModelTooLargeError:
             return None
 
+    @property
+    def dynamics(self) -> _Dynamics:
+        """What `step` reads (the robots' motion rows, goals, rewards, the margin; shared by
+        this world's envs, read-only): for steppers that repeat `step` without the model."""
+        return self._dynamics
+
     def __getstate__(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if k not in self._REBUILT}
 

@@ -1,4 +1,4 @@
-"""The numba kernel: the whole `TabularTeam.learn` loop on an exact-model topo_nav world.
+"""The numba kernel: the whole `TabularTeam.learn` loop on a topo_nav world.
 
 `run` advances the env and every robot by up to `n_steps` learning steps and stops early at a
 logging boundary when asked to (so a Python callback can run between chunks). It mirrors, draw
@@ -18,7 +18,10 @@ counters of `TabularTeam.learn`. Its arguments are grouped by meaning in the nam
 - the env reads its own Generator and buffer, and 16-byte outcome records (see
   `state.env_tables`): ``head`` holds each (state, joint action)'s first outcome, the likeliest
   (>= 0.81 on the maze), the rows of all of a state's joint actions adjacent; ``outcomes`` the
-  full rows, read only when the draw falls past the first;
+  full rows, read only when the draw falls past the first; on games of more than
+  `topo_nav_env.core.MEMO_ROWS` (state, joint action) rows, where the Python env steps from
+  the robots' own motion rows, the kernel does too (``Env.factored``, `_motion_step`: the same
+  hierarchical pick, margin fallback to the joint row and reward rule, no model needed);
 - the loop is bound by memory latency (the tables are larger than L2), so it asks for the next
   state's record, head rows and optimal-action row as soon as that state is known
   (`_prefetch`, a hint that never changes a result), and, before the joint action is known,
@@ -74,6 +77,9 @@ CQL, JOINT_ACTION_Q, CENTRAL_Q, INDEPENDENT_Q, DISTRIBUTED_Q, HYSTERETIC_Q = ran
 SPECULATE_NONE, SPECULATE_LAST, SPECULATE_ALL = 0, 1, 2
 # Env.ints: uniform buffer read / held, joint state, step counter, last collision, just reset
 E_POS, E_LEN, E_STATE, E_CYCLES, E_COLLISION, E_RESET = 0, 1, 2, 3, 4, 5
+# rows of Motion.work: the robots' poses and nodes, their next poses and nodes, their actions
+W_POSE, W_NODE, W_NEXT_POSE, W_NEXT_NODE, W_ACTION = 0, 1, 2, 3, 4
+NUM_WORK = 5
 # Progress.acc (interval and total counters) and the columns of Progress.irows ...
 A_STEPS, A_DECISIONS, A_COORDINATED, A_OPTIMAL, A_COLLISIONS, A_EPISODES = 0, 1, 2, 3, 4, 5
 A_TOTAL_EPISODES, A_TIMESTEPS = 6, 7
@@ -138,10 +144,38 @@ class EnvTables(NamedTuple):
     initial: np.ndarray  # the cdf of the initial state
 
 
-class Env(NamedTuple):
-    """The world: its model's tables, its simulator state and settings."""
+class Motion(NamedTuple):
+    """The robots' motion and the reward rule as `TeamNavEnv.step` reads them without the joint
+    model (`state.motion_tables`, from the world's `dynamics`): per robot r, pose p, action a
+    and outcome o (those of positive probability, in the motion table's order) the cdf, the
+    outcome's interval ``[low, low + width)`` of [0, 1) and next pose and node."""
 
+    scan: np.ndarray  # [r, p, a, o]: the cdf with the row's last outcome at +inf, so a scan for
+    # the first ``scan > v`` stops at an outcome even for a rescaled draw rounded up to 1
+    prob: np.ndarray  # [r, p, a, o]: the outcome's probability (the joint row's factors)
+    low: np.ndarray  # [r, p, a, o]
+    width: np.ndarray  # [r, p, a, o]
+    next_pose: np.ndarray  # [r, p, a, o]
+    next_node: np.ndarray  # [r, p, a, o]
+    num_outcomes: np.ndarray  # [r, p, a]: the row's outcomes
+    pose_node: np.ndarray  # [r, p]
+    pose_counts: np.ndarray  # [r]
+    strides: np.ndarray  # [r]: robot r's pose's share of the joint state (robot 0 most significant)
+    goals: np.ndarray  # [r]: goal nodes
+    swap: bool  # robots crossing one edge in opposite directions collide
+    code_rewards: np.ndarray  # [collision + 2 * goal]: the step's reward
+    margin: float  # draws this close to an interval's end take the joint row (`joint_outcomes`)
+    snap: float  # `topo_nav_env.model.CDF_SNAP`: the joint row's running sums from it are 1
+    start: int  # the start state of `reset`
+    work: np.ndarray  # int64 [W_*, r] scratch: poses and nodes now, next ones, actions
+
+
+class Env(NamedTuple):
+    """The world: its model's tables or its robots' motion, its simulator state and settings."""
+
+    factored: bool  # stepped from `motion` (`tables` a stub), else from the model's `tables`
     tables: EnvTables
+    motion: Motion  # a 1-robot stub when not `factored`
     rng: np.random.Generator
     buf: np.ndarray  # the uniform buffer (`TeamNavEnv._uniform`)
     ints: np.ndarray  # int64, E_*
@@ -404,6 +438,8 @@ def _env_uniform(rng, buf, ints, block):
 @njit(cache=True, _nrt=False, inline="always")
 def _env_step(s, joint, env):
     """`TeamNavEnv.step`'s outcome of `joint` in `s`: (next state, flags, reward)."""
+    if env.factored:
+        return _motion_step(s, joint, env.motion, env.rng, env.buf, env.ints, env.block)
     head, rewards = env.tables.head, env.tables.rewards
     row = s * env.num_joint + joint
     u = _env_uniform(env.rng, env.buf, env.ints, env.block)
@@ -419,6 +455,95 @@ def _env_step(s, joint, env):
         outcomes.flags[row, o],
         rewards[outcomes.reward[row, o]],
     )
+
+
+@njit(cache=True, _nrt=False)
+def _motion_step(s, joint, motion, rng, buf, ints, block):
+    """`TeamNavEnv.step` from the robots' motion rows (its ``else:`` branch): each robot's
+    outcome picked hierarchically from one draw (robot 0's from it, the draw rescaled within
+    that outcome's interval for robot 1, ...), the joint row (`_exact_poses`) where the draw
+    lies within the margin of an interval's end; then collisions, goal and reward."""
+    scan, low, width = motion.scan, motion.low, motion.width
+    next_pose, next_node, pose_node = motion.next_pose, motion.next_node, motion.pose_node
+    pose_counts, strides, goals = motion.pose_counts, motion.strides, motion.goals
+    work = motion.work
+    n, num_actions = strides.shape[0], scan.shape[2]
+    u = _env_uniform(rng, buf, ints, block)
+    v, scale, s2, rest, terminal = u, 1.0, np.int64(0), joint, True
+    for k in range(n - 1, -1, -1):  # the joint action's digits, robot 0 the most significant
+        work[W_ACTION, k] = rest % num_actions
+        rest //= num_actions
+    for k in range(n):
+        p, a = (s // strides[k]) % pose_counts[k], work[W_ACTION, k]
+        work[W_POSE, k], work[W_NODE, k] = p, pose_node[k, p]
+        terminal = terminal and pose_node[k, p] == goals[k]
+        o = 0
+        while scan[k, p, a, o] <= v:
+            o += 1
+        v = (v - low[k, p, a, o]) / width[k, p, a, o]
+        scale *= width[k, p, a, o]
+        work[W_NEXT_POSE, k], work[W_NEXT_NODE, k] = next_pose[k, p, a, o], next_node[k, p, a, o]
+        s2 += next_pose[k, p, a, o] * strides[k]
+    if terminal:  # absorbing (only set_sim_state leaves the robots there): stay, reward 0
+        return np.int64(s), np.uint8(F_TERMINAL), 0.0
+    margin = motion.margin
+    if scale * (v if v < 0.5 else 1.0 - v) < margin or u >= 1.0 - margin:
+        s2 = _exact_poses(u, motion)
+    collision = False
+    for i in range(n):
+        here_i, there_i = work[W_NODE, i], work[W_NEXT_NODE, i]
+        for j in range(i + 1, n):
+            here_j, there_j = work[W_NODE, j], work[W_NEXT_NODE, j]
+            if there_i == there_j or (
+                motion.swap and here_i == there_j and here_j == there_i and here_i != there_i
+            ):
+                collision = True
+    goal = True
+    for k in range(n):
+        goal = goal and work[W_NEXT_NODE, k] == goals[k]
+    code = (1 if collision else 0) + (2 if goal else 0)
+    flags = (F_COLLISION if collision else 0) | (F_TERMINAL if goal else 0)
+    return s2, np.uint8(flags), motion.code_rewards[code]
+
+
+@njit(cache=True, _nrt=False)
+def _exact_poses(u, motion):
+    """`_Dynamics.exact_poses`: the outcome that the joint row of the poses and actions in
+    ``motion.work`` picks for `u`; its next poses and nodes written there, its joint state
+    returned. The row is `_Dynamics.joint_outcomes`'s, streamed: each outcome's probability the
+    product robot by robot (robot 0 first), outcomes in product order (robot n-1's fastest),
+    those of probability 0 left out, the running sum added outcome by outcome; the first
+    outcome whose sum exceeds `u` or reaches `CDF_SNAP` (where the row is 1), else the last."""
+    prob, count, strides, work = motion.prob, motion.num_outcomes, motion.strides, motion.work
+    next_pose, next_node = motion.next_pose, motion.next_node
+    n = strides.shape[0]
+    size = 1
+    for k in range(n):
+        size *= count[k, work[W_POSE, k], work[W_ACTION, k]]
+    total, chosen = 0.0, 0
+    for f in range(size):
+        p, rest = 1.0, f
+        for k in range(n - 1, -1, -1):  # the outcome's digits into the next-pose row
+            width = count[k, work[W_POSE, k], work[W_ACTION, k]]
+            work[W_NEXT_POSE, k] = rest % width
+            rest //= width
+        for k in range(n):
+            q = prob[k, work[W_POSE, k], work[W_ACTION, k], work[W_NEXT_POSE, k]]
+            p = q if k == 0 else p * q
+        if p == 0.0:  # a product underflowed: no outcome
+            continue
+        chosen = f
+        total += p
+        if total > u or total >= motion.snap:
+            break
+    rest, s2 = chosen, np.int64(0)
+    for k in range(n - 1, -1, -1):
+        p, a = work[W_POSE, k], work[W_ACTION, k]
+        o = rest % count[k, p, a]
+        rest //= count[k, p, a]
+        work[W_NEXT_POSE, k], work[W_NEXT_NODE, k] = next_pose[k, p, a, o], next_node[k, p, a, o]
+        s2 += next_pose[k, p, a, o] * strides[k]
+    return s2
 
 
 @njit(cache=True, _nrt=False, inline="always")
@@ -448,7 +573,8 @@ def _env_advance(s, joint, env, belief):
 def _env_reset(env, belief):
     """`TeamNavEnv.reset` (no seed) and the belief wrapper's reset after it (which may set the
     filter's error flag)."""
-    s = _bisect_right(env.tables.initial, _env_uniform(env.rng, env.buf, env.ints, env.block))
+    u = _env_uniform(env.rng, env.buf, env.ints, env.block)
+    s = np.int64(env.motion.start) if env.factored else _bisect_right(env.tables.initial, u)
     ints = env.ints
     ints[E_STATE], ints[E_CYCLES], ints[E_COLLISION], ints[E_RESET] = s, 0, 0, 1
     if belief.on:

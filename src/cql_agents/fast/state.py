@@ -40,7 +40,9 @@ from cql_agents.progress import ProgressLine
 from cql_agents.replay import COLUMNS, DTYPES
 from cql_agents.schedules import Epsilon, PowerDecay, StepSize
 from cql_agents.streams import BLOCK
+from topo_nav_env.core import MEMO_ROWS
 from topo_nav_env.core import UNIFORM_BLOCK as ENV_BLOCK
+from topo_nav_env.model import CDF_SNAP
 
 ALGORITHM_CODES: dict[type, int] = {
     L.CoordinatedQLearner: loop.CQL,
@@ -125,6 +127,65 @@ def env_tables(model) -> loop.EnvTables:
     return cached
 
 
+def motion_tables(world) -> loop.Motion:
+    """A world's motion as the kernel's factored stepper reads it, from `TeamNavEnv.dynamics`:
+    every robot's rows (``robot_rows``: the cdf, the intervals ``low, width``, next poses and
+    nodes of the outcomes of positive probability, the very floats `step` uses), their
+    probabilities (the motion table's, the factors of `joint_outcomes`), the reward rule (goals,
+    swaps, ``code_rewards``) and the margin; fresh scratch. Every robot has the world's motion."""
+    dynamics, probs = world.dynamics, world.world.motion.prob.tolist()
+    rows, n = dynamics.robot_rows, len(dynamics.strides)
+    num_poses, num_actions = len(rows), len(rows[0])
+    depth = max(len(cdf) for row in rows for cdf, _ in row.values())
+    motion = _motion_arrays(n, num_poses, num_actions, depth)
+    for pose, row in enumerate(rows):
+        for action, (cdf, outcomes) in row.items():
+            width = len(cdf)
+            at = (slice(None), pose, action, slice(0, width))
+            motion.scan[at] = [*cdf[:-1], np.inf]
+            motion.low[at] = [low for _, _, low, _ in outcomes[:width]]
+            motion.width[at] = [size for *_, size in outcomes[:width]]
+            motion.next_pose[at] = [target for target, *_ in outcomes[:width]]
+            motion.next_node[at] = [node for _, node, *_ in outcomes[:width]]
+            motion.prob[at] = [p for p in probs[pose][action] if p > 0]  # in the table's order
+            motion.num_outcomes[:, pose, action] = width
+    motion.pose_node[:] = dynamics.pose_node
+    motion.pose_counts[:] = dynamics.pose_counts
+    motion.strides[:] = dynamics.strides
+    motion.goals[:] = dynamics.goals
+    motion.code_rewards[:] = dynamics.code_rewards
+    return motion._replace(
+        swap=dynamics.pairs is not None,
+        margin=float(dynamics.margin),
+        snap=float(CDF_SNAP),
+        start=int(dynamics.start_state),
+    )
+
+
+def _motion_arrays(num_robots: int, num_poses: int, num_actions: int, depth: int) -> loop.Motion:
+    """`loop.Motion` of these sizes: zero tables (the scan at +inf, widths 1), no swaps."""
+    shape = (num_robots, num_poses, num_actions, depth)
+    return loop.Motion(
+        scan=np.full(shape, np.inf),
+        prob=np.zeros(shape),
+        low=np.zeros(shape),
+        width=np.ones(shape),
+        next_pose=np.zeros(shape, dtype=np.int64),
+        next_node=np.zeros(shape, dtype=np.int64),
+        num_outcomes=np.ones(shape[:3], dtype=np.int64),
+        pose_node=np.zeros(shape[:2], dtype=np.int64),
+        pose_counts=np.ones(num_robots, dtype=np.int64),
+        strides=np.ones(num_robots, dtype=np.int64),
+        goals=np.zeros(num_robots, dtype=np.int64),
+        swap=False,
+        code_rewards=np.zeros(4),
+        margin=0.0,
+        snap=1.0,
+        start=0,
+        work=np.zeros((loop.NUM_WORK, num_robots), dtype=np.int64),
+    )
+
+
 def _outcome_views(record: np.ndarray, wide: bool) -> loop.Outcomes:
     """cdf (f8), next state (i4), reward index (u2, or u4 when `wide`) and flags (u1) of
     outcome records (the last axis: 16 or 24 bytes)."""
@@ -152,6 +213,16 @@ def _field(record: np.ndarray, offset: int, dtype, shape: tuple[int, ...] = ()) 
     view = view.reshape(record.shape[:-1] + shape)  # splits the last axis: never a copy
     assert np.shares_memory(view, record)
     return view
+
+
+# the tables of the stepper an env does not use: one array type either way (one compiled kernel)
+_ENV_STUB = loop.EnvTables(
+    head=_outcome_views(_aligned((1, 16)), wide=False),
+    outcomes=_outcome_views(_aligned((1, 1, 16)), wide=False),
+    rewards=np.zeros(1),
+    initial=np.ones(1),
+)
+_MOTION_STUB = _motion_arrays(1, 1, 1, 1)
 
 
 def check_env(team) -> tuple[Any, Any]:
@@ -625,8 +696,8 @@ def learn_compiled(
     world, wrapper = check_env(team)
     env = team.env  # the world, or the belief wrapper around it
     algo = _algorithm(team)
-    model = world.model
-    if team.training.optimal is None:
+    model = world.model_within_budget()
+    if team.training.optimal is None and model is not None:
         team.training.optimal = optimal_action_mask(model)
     if team.training.needs_reset:
         team.training.observations, team.training.infos = env.reset(seed=team.env_seed)
@@ -665,7 +736,10 @@ def learn_compiled(
         facc=facc,
         irows=irows,
         frows=frows,
-        optimal=np.ascontiguousarray(team.training.optimal, dtype=np.bool_),
+        optimal=np.ascontiguousarray(
+            np.zeros((1, 1)) if team.training.optimal is None else team.training.optimal,
+            dtype=np.bool_,
+        ),
         has_optimal=team.training.optimal is not None,
         log_interval=log_interval,
         stop_at_log=callback is not None,
@@ -720,8 +794,18 @@ def learn_compiled(
 
 
 def _env_arrays(world, num_joint: int, reset: bool) -> loop.Env:
-    """The world's model tables and simulation state (`TeamNavEnv.get_sim_state`) as the
-    kernel's `loop.Env`; `reset`: the episode has just been reset (no collision yet)."""
+    """The world's tables and simulation state (`TeamNavEnv.get_sim_state`) as the kernel's
+    `loop.Env`; `reset`: the episode has just been reset (no collision yet).
+
+    The tables are the dense model's (`env_tables`) for games of at most `MEMO_ROWS` (state,
+    joint action) rows, where the Python env too steps from joint rows, else the robots' motion
+    (`motion_tables`), without reading ``world.model`` (which would build or refuse it)."""
+    dynamics = world.dynamics
+    if dynamics.num_states > np.iinfo(np.int64).max:
+        raise ValueError(
+            f"backend='numba' keeps joint states in int64: this world's {dynamics.num_states:,} "
+            "exceed it; use backend='python'"
+        )
     sim = world.get_sim_state()
     rest = sim["uniforms"]
     buf = np.zeros(max(ENV_BLOCK, len(rest)))
@@ -730,8 +814,11 @@ def _env_arrays(world, num_joint: int, reset: bool) -> loop.Env:
     ints = np.array(
         [0, len(rest), sim["state"], sim["cycles"], collision, int(reset)], dtype=np.int64
     )
+    factored = dynamics.num_states * num_joint > MEMO_ROWS
     return loop.Env(
-        tables=env_tables(world.model),
+        factored=factored,
+        tables=_ENV_STUB if factored else env_tables(world.model),
+        motion=motion_tables(world) if factored else _MOTION_STUB,
         rng=world.np_random,
         buf=buf,
         ints=ints,
@@ -848,8 +935,8 @@ def evaluate_compiled(team, env, episodes: int, seed: int | None, gamma: float |
     if not isinstance(episodes, int | np.integer) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     world, wrapper = _check_eval_env(team, env)
-    model = world.model
-    gamma = model.gamma if gamma is None else gamma
+    model = world.model_within_budget()
+    gamma = world.gamma if gamma is None else gamma
     if not isinstance(gamma, int | float) or not 0 < gamma <= 1:
         raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
     algo = _algorithm(team)
