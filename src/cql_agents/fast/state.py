@@ -801,10 +801,10 @@ def _env_arrays(world, num_joint: int, reset: bool) -> loop.Env:
     joint action) rows, where the Python env too steps from joint rows, else the robots' motion
     (`motion_tables`), without reading ``world.model`` (which would build or refuse it)."""
     dynamics = world.dynamics
-    if dynamics.num_states > np.iinfo(np.int64).max:
+    if dynamics.num_states - 1 > np.iinfo(np.int64).max:
         raise ValueError(
-            f"backend='numba' keeps joint states in int64: this world's {dynamics.num_states:,} "
-            "exceed it; use backend='python'"
+            f"backend='numba' keeps joint states in int64 (at most 2**63): this world has "
+            f"{dynamics.num_states:,}; use backend='python'"
         )
     sim = world.get_sim_state()
     rest = sim["uniforms"]
