@@ -286,6 +286,7 @@ class Learners(NamedTuple):
     ring: Ring
     counters: np.ndarray  # [r] = (added, replayed)
     keys: Keys
+    distinct: int  # tables: 1 when the robots share one (a robot axis of stride 0), else robots
 
 
 class Layout(NamedTuple):
@@ -640,7 +641,7 @@ def _numbered(state, hyper, learners, layout):
     keys.slots[i] = row + 1
     keys.states[row] = state
     q, n_sa, n_s, gmin = learners.q, learners.n_sa, learners.n_s, learners.gmin
-    for r in range(q.shape[1]):
+    for r in range(learners.distinct):
         width = layout.width[r]
         for a in range(width):
             q[row, r, a] = keys.q_init
@@ -1428,7 +1429,7 @@ def run(n_steps, hyper, env, belief, streams, learners, layout, progress, scratc
         truncated = (not terminated) and ints[E_CYCLES] >= env.max_cycles
         if progress.has_optimal and optimal[s, joint]:
             acc[A_OPTIMAL] += 1
-        for r in range(num_robots):
+        for r in range(learners.distinct):  # (one update of a shared table)
             _observe(
                 r, key, joint, reward, key2, terminated, hyper, learners, layout, streams, scratch
             )

@@ -61,6 +61,7 @@ SCHEDULE_SIZE = 4096  # visit counts whose schedule values the kernel looks up i
 SPECULATE = {loop.CQL: loop.SPECULATE_LAST, loop.CENTRAL_Q: loop.SPECULATE_ALL}
 RECORD_ALIGN = 64  # bytes: state records start on a cache line
 SPARSE_ROWS = 1024  # the rows sparse tables first get (then doubled as needed)
+COPY_ROWS = 1 << 16  # rows copied at a time when the kept tables grow (bounded temporaries)
 
 
 @functools.lru_cache(maxsize=16)
@@ -506,19 +507,26 @@ class CompiledTables:
     def __init__(
         self, team, algo: int, total_timesteps: int, replay: bool = True, rows: int = 0
     ) -> None:
+        """The team's tables packed for a call of `total_timesteps` steps (`replay`: with the
+        replay rings), with room for `rows` states; a kept `team.compiled` is copied as it is
+        (tables grown, counts widened), else the Python learners' tables are converted."""
         robots = _robots(team)
         previous = team.compiled
-        with _gc_paused():
-            tables = [
-                previous.tables(r) if previous is not None else learner.tables()
-                for r, learner in enumerate(robots)
-            ]
         self.team, self.robots, self.algo = team, robots, algo
-        num_robots, held = len(robots), len(tables[0]["q"])
-        width = np.array([t["q"].shape[1] for t in tables], dtype=np.int64)
-        num_joint = robots[0].num_joint
-        # a count grows by at most one a step: int32 unless it could overflow before `bound`
-        largest = max(int(t[key].max(initial=0)) for t in tables for key in ("n_sa", "n_s"))
+        num_robots, num_joint = len(robots), robots[0].num_joint
+        width = np.array([learner.width for learner in robots], dtype=np.int64)
+        if previous is None:
+            with _gc_paused():
+                tables = [learner.tables() for learner in robots]
+            held = len(tables[0]["q"])
+            largest = max(int(t[key].max(initial=0)) for t in tables for key in ("n_sa", "n_s"))
+            # CQL's and JointActionQ's robots update one joint-action row identically (one
+            # reward, one next state, one step size): while their tables are equal, kept once
+            shared = _shared(algo, tables)
+        else:
+            held, shared = previous.rows, previous.arrays.distinct == 1
+            largest = previous.largest + team.num_timesteps - previous.steps_at_pack
+        # a count grows by at most one a step: int32 unless it could overflow in this call
         counts = np.int32 if largest + total_timesteps < 2**31 else np.int64
         self.count_bound = 2**31 if counts is np.int32 else 2**63
         self.largest, self.steps_at_pack = largest, team.num_timesteps
@@ -530,22 +538,43 @@ class CompiledTables:
             if previous is not None:
                 capacity = max(capacity, len(previous.arrays.keys.states))
             capacity = team.table_rows_within_budget(capacity, held + 3)
-        q, n_sa, n_s, hist = state_records(
-            capacity, num_robots, int(width.max()), m, counts, history
-        )
+        distinct = 1 if shared else num_robots
+        q, n_sa, n_s, hist = state_records(capacity, distinct, int(width.max()), m, counts, history)
         policy = np.full((capacity, num_robots), -1, dtype=np.int64)
-        gmin = np.zeros((num_robots, 2), dtype=np.int64)
-        for r, t in enumerate(tables):
-            q[:held, r, : width[r]] = t["q"]
-            n_sa[:held, r, : width[r]] = t["n_sa"]
-            n_s[:held, r] = t["n_s"]
-            if "history" in t:
-                hist[:held, r, 2:] = t["history"]
-                hist[:held, r, 1] = (t["history"] >= 0).sum(axis=1)
-                gmin[r] = t["global_min"]
-            if "policy" in t:
-                policy[:held, r] = t["policy"]
-        ring, counters = _replay_arrays(robots, tables, total_timesteps if replay else None)
+        gmin = np.zeros((distinct, 2), dtype=np.int64)
+        if previous is None:
+            for r, t in enumerate(tables[:distinct]):
+                q[:held, r, : width[r]] = t["q"]
+                n_sa[:held, r, : width[r]] = t["n_sa"]
+                n_s[:held, r] = t["n_s"]
+                if "history" in t:
+                    hist[:held, r, 2:] = t["history"]
+                    hist[:held, r, 1] = (t["history"] >= 0).sum(axis=1)
+                    gmin[r] = t["global_min"]
+                if "policy" in t:
+                    policy[:held, r] = t["policy"]
+            ring, counters = _replay_arrays(
+                robots[:distinct], tables[:distinct], total_timesteps if replay else None
+            )
+        else:  # the kernel's records as they are (the rows' rings too), row block by block
+            old = previous.arrays
+            for begin in range(0, held, COPY_ROWS):
+                rows_ = slice(begin, min(held, begin + COPY_ROWS))
+                q[rows_] = old.q[rows_, :distinct]
+                n_sa[rows_] = old.n_sa[rows_, :distinct]
+                n_s[rows_] = old.n_s[rows_, :distinct]
+                if algo == loop.CQL:
+                    hist[rows_] = old.hist[rows_, :distinct]
+            policy[:held] = old.policy[:held]
+            gmin[:] = old.gmin[:distinct]
+            ring, counters = _grown_ring(
+                robots[0], old, distinct, total_timesteps if replay else None
+            )
+        if shared:  # every robot's row reads the one table: a robot axis of stride 0
+            q, n_sa, n_s, hist = (_on_every_robot(a, num_robots, 1) for a in (q, n_sa, n_s, hist))
+            gmin = _on_every_robot(gmin, num_robots, 0)
+            counters = _on_every_robot(counters, num_robots, 0)
+            ring = loop.Ring(*(_on_every_robot(a, num_robots, 0) for a in ring))
         if previous is not None:
             keys = _grown_keys(previous.arrays.keys, capacity)
             explored = previous.arrays.explored
@@ -563,6 +592,7 @@ class CompiledTables:
             ring=ring,
             counters=counters,
             keys=keys,
+            distinct=distinct,
         )
         self.layout = loop.Layout(
             own=np.array([list(learner.own) for learner in robots], dtype=np.int64),
@@ -648,6 +678,26 @@ class CompiledTables:
         _set_streams([learner.stream for learner in self.robots], self.streams)
 
 
+def _shared(algo: int, tables: list[dict]) -> bool:
+    """Whether the robots' tables are one joint-action table (`CompiledTables`)."""
+    if algo not in (loop.CQL, loop.JOINT_ACTION_Q) or len(tables) == 1:
+        return False
+    first = tables[0]
+    return all(
+        first.keys() == t.keys() and all(np.array_equal(first[k], t[k]) for k in first)
+        for t in tables[1:]
+    )
+
+
+def _on_every_robot(array: np.ndarray, robots: int, axis: int) -> np.ndarray:
+    """`array`, whose robot `axis` has length 1, seen by every robot: that axis of length
+    `robots` and stride 0."""
+    shape = list(array.shape)
+    strides = list(array.strides)
+    shape[axis], strides[axis] = robots, 0
+    return np.lib.stride_tricks.as_strided(array, tuple(shape), tuple(strides))
+
+
 def _keys(team, capacity: int) -> loop.Keys:
     """`loop.Keys` of a team's tables: with sparse tables the rows' joint states, hashed."""
     adapter = team.adapter
@@ -723,6 +773,22 @@ def _replay_arrays(learners, tables, total_timesteps: int | None) -> tuple[loop.
         for buffer, name in zip(ring, COLUMNS, strict=True):
             buffer[r, : held[r]] = t[f"replay_{name}"]
         counters[r] = t["replay_counters"]
+    return ring, counters
+
+
+def _grown_ring(
+    learner, old: loop.Learners, distinct: int, total_timesteps: int | None
+) -> tuple[loop.Ring, np.ndarray]:
+    """`old`'s replay rings and counters (the first `distinct` robots'), with room for the
+    slots another `total_timesteps` steps reach (unchanged stubs without replay)."""
+    counters = old.counters[:distinct].copy()
+    if not learner.replay or total_timesteps is None:
+        return loop.Ring(*(a[:distinct].copy() for a in old.ring)), counters
+    held = old.ring.s.shape[1]
+    room = max(held, min(learner.buffer.capacity, int(counters[:, 0].max()) + total_timesteps))
+    ring = loop.Ring(*(np.zeros((distinct, room), dtype) for dtype in DTYPES))
+    for new, previous in zip(ring, old.ring, strict=True):
+        new[:, :held] = previous[:distinct]
     return ring, counters
 
 
