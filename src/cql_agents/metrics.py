@@ -105,12 +105,22 @@ class IntervalStats:
         }
 
 
-def optimal_action_mask(model, tol: float = 1e-6) -> np.ndarray:
-    """``mask[s, a]``: joint action a is optimal in state s under Q* (value iteration)."""
+def optimal_action_mask(model, tol: float = 1e-6, states=None) -> np.ndarray:
+    """``mask[s, a]``: joint action a is optimal in state s under Q* (value iteration).
+
+    `model` is a `TabularModel`, or a topo_nav env: then Q* comes from factored value iteration
+    (`topo_nav_env.factored`, for worlds whose dense model is over its budget). With `states`,
+    the rows of those states only (all states of 4 robots on the warehouse: 533 MB of bools).
+    """
+    from topo_nav_env.model import TabularModel
     from topo_nav_env.solve import optimal_q
 
-    q = optimal_q(model)
-    return q >= q.max(axis=1, keepdims=True) - tol
+    if isinstance(model, TabularModel):
+        q = optimal_q(model) if states is None else optimal_q(model)[np.asarray(states)]
+        return q >= q.max(axis=1, keepdims=True) - tol
+    from topo_nav_env.factored import factored_optimal_mask, optimal_values
+
+    return factored_optimal_mask(model, optimal_values(model), states, tol)
 
 
 @dataclass(frozen=True)

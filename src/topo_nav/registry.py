@@ -32,6 +32,7 @@ from typing import Any
 
 from cql_agents.team import ALGORITHMS, TabularTeam
 from topo_nav_env import grid_v0, maze_v0, topo_v0, warehouse_v0
+from topo_nav_env.factored import FactoredGame, optimal_values
 from topo_nav_env.model import JointCounts, ModelTooLargeError, check_budget_bytes
 from topo_nav_env.planners import QMDP, QStarMLS
 from topo_nav_env.solve import optimal_q
@@ -287,13 +288,19 @@ def base_model(env: Any):
 
 
 def optimal_value(env: Any) -> float | None:
-    """V*(start) of the env's exact model (value iteration, cached per model); None without a
-    model, or with a warning when the model is over its memory budget (V* unavailable)."""
+    """V*(start) of the env's exact model (value iteration, cached per model); when the model is
+    over its memory budget, of factored value iteration (`topo_nav_env.factored.optimal_values`,
+    cached per world) if that fits the budget; else None with a warning (V* unavailable)."""
     try:
         model = base_model(env)
     except ModelTooLargeError as error:
-        log.warning("V* is unavailable: %s", error)
-        return None
+        try:
+            start = FactoredGame.of(env).start_state
+            values = optimal_values(env)
+        except (ModelTooLargeError, TypeError) as factored_error:
+            log.warning("V* is unavailable: %s; %s", error, factored_error)
+            return None
+        return float(values[start])
     if model is None:
         return None
     return float(optimal_q(model)[model.start_state].max())

@@ -50,6 +50,23 @@ def optimal_joint_actions(q: np.ndarray, state: int, tol: float = 1e-6) -> np.nd
     return np.flatnonzero(row >= row.max() - tol)
 
 
+def check_deterministic_policy(policy, num_states: int, num_joint_actions: int) -> np.ndarray:
+    """`policy` as an array when it is one joint action in 0..num_joint_actions-1 per state,
+    else a TypeError or ValueError naming the dtype, shape or state."""
+    policy = np.asarray(policy)
+    if policy.shape != (num_states,):
+        raise ValueError(f"policy must have shape ({num_states},), got {policy.shape}")
+    if not np.issubdtype(policy.dtype, np.integer):
+        raise TypeError(f"a deterministic policy needs integer joint actions, got {policy.dtype}")
+    bad = (policy < 0) | (policy >= num_joint_actions)
+    if bad.any():
+        s = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"joint action {policy[s]} of state {s} is outside 0..{num_joint_actions - 1}"
+        )
+    return policy
+
+
 def evaluate_policy(
     model: TabularModel,
     policy: np.ndarray,
@@ -68,16 +85,7 @@ def evaluate_policy(
     if states is not None:
         return _evaluate_on(model, policy, states, tol, max_iter)
     if policy.shape == (model.num_states,):
-        if not np.issubdtype(policy.dtype, np.integer):
-            raise TypeError(
-                f"a deterministic policy needs integer joint actions, got {policy.dtype}"
-            )
-        bad = (policy < 0) | (policy >= model.num_joint_actions)
-        if bad.any():
-            s = int(np.flatnonzero(bad)[0])
-            raise ValueError(
-                f"joint action {policy[s]} of state {s} is outside 0..{model.num_joint_actions - 1}"
-            )
+        check_deterministic_policy(policy, model.num_states, model.num_joint_actions)
         probs = np.zeros((model.num_states, model.num_joint_actions))
         probs[np.arange(model.num_states), policy] = 1.0
     elif policy.shape == (model.num_states, model.num_joint_actions):
