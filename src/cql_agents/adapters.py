@@ -142,9 +142,14 @@ class _HashedKey:
 
     size = None
 
-    def __init__(self, limit: int, label: str) -> None:
+    ADVICE = (
+        "every distinct value is a new state (continuous observations make about one per "
+        "step); discretise the observations or raise max_states"
+    )
+
+    def __init__(self, limit: int, label: str, advice: str = ADVICE) -> None:
         self.index: dict = {}
-        self.limit, self.label = limit, label
+        self.limit, self.label, self.advice = limit, label, advice
 
     def __call__(self, values) -> int:
         key = _hashable(values)
@@ -153,9 +158,7 @@ class _HashedKey:
             found = len(self.index)
             if found >= self.limit:
                 raise ValueError(
-                    f"the state keys of {self.label} reached max_states={self.limit}: every "
-                    "distinct value is a new state (continuous observations make about one per "
-                    "step); discretise the observations or raise max_states"
+                    f"the state keys of {self.label} reached max_states={self.limit}: {self.advice}"
                 )
             self.index[key] = found
         return found
@@ -256,7 +259,9 @@ class EnvAdapter:
             it is parallelizable.
         state_key: "observation", "joint_observation" or "state" (module docstring).
         state_fn: ``state_fn(env) -> value`` replaces the state key.
-        max_states: the most keys each hashed table numbers (module docstring).
+        max_states: the most keys each hashed table numbers (module docstring); None:
+            `DEFAULT_MAX_STATES`, or for sparse tables keyed by a world's joint pose the world's
+            joint states.
     """
 
     def __init__(
@@ -264,11 +269,16 @@ class EnvAdapter:
         env: Any,
         state_fn: Callable[[Any], Any] | None = None,
         state_key: str = "observation",
-        max_states: int = DEFAULT_MAX_STATES,
+        max_states: int | None = None,
     ) -> None:
         if state_key not in STATE_KEYS:
             raise ValueError(f"state_key must be one of {STATE_KEYS}, got {state_key!r}")
-        self.max_states = check_count("max_states", max_states, 1)
+        # None: DEFAULT_MAX_STATES, or every joint state of sparse tables keyed by a world's
+        # joint pose (a finite set, see `sparse_keys`)
+        self._max_states_given = max_states is not None
+        self.max_states = check_count(
+            "max_states", DEFAULT_MAX_STATES if max_states is None else max_states, 1
+        )
         self.env = as_parallel(env)
         self.agents: list[str] = list(self.env.possible_agents)
         if not self.agents:
@@ -323,10 +333,20 @@ class EnvAdapter:
         tables then hold the visited states only, however large the observation space."""
         if self.keyed_by == "observation":
             labels = [f"{agent}'s observations" for agent in self.agents]
+        elif self.keyed_by == "model":
+            assert self.counts is not None  # keyed by the joint pose of a topo_nav world
+            labels = [f"the world's joint states (it has {self.counts.num_states:,})"]
+            if not self._max_states_given:
+                self.max_states = self.counts.num_states
         else:
             labels = ["the joint observations" if self.keyed_by != "state" else "env.state()"]
+        advice = (
+            "raise max_states (the visited states' tables grow with it)"
+            if self.keyed_by == "model"
+            else _HashedKey.ADVICE
+        )
         self._keys = [
-            key if isinstance(key, _HashedKey) else self._hashed(label)
+            key if isinstance(key, _HashedKey) else _HashedKey(self.max_states, label, advice)
             for key, label in zip(self._keys, labels, strict=True)
         ]
         self.sparse = True

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from cql_agents.adapters import DEFAULT_MAX_STATES, UNSEEN, EnvAdapter, as_parallel
+from cql_agents.adapters import UNSEEN, EnvAdapter, as_parallel
 from cql_agents.config import (
     CQLConfig,
     DistributedQConfig,
@@ -129,10 +129,12 @@ class TabularTeam:
         state_fn: ``state_fn(env) -> value`` replaces the state key (centralised, like "state").
         max_states: the most state keys a hashed table numbers (keys of observations that are
             not small integer spaces, see `cql_agents.adapters`); reaching it is an error.
+            Default: 1,000,000, or with sparse tables on a topo_nav world its joint states
+            (they are finite); saved as decided.
         tables: "dense" (a row for every state key of an integer observation space, allocated
             up front), "sparse" (rows for the states visited only, numbered as first seen, at
             most ``max_states``: for many robots) or "auto" (default: dense when it fits
-            ``max_table_bytes``, else sparse); saved as decided. The numba backend needs dense.
+            ``max_table_bytes``, else sparse); saved as decided.
         max_table_bytes: refuse tables (estimated as arrays, replay buffers full) larger than
             this; default `default_table_budget()`. Not saved with the model.
         backend: "python", or "numba" for envs with an exact model (needs the ``[fast]`` extra).
@@ -167,7 +169,7 @@ class TabularTeam:
         buffer_size: int = 1_000_000,
         state_key: str | None = None,
         state_fn: Callable | None = None,
-        max_states: int = DEFAULT_MAX_STATES,
+        max_states: int | None = None,
         tables: str = "auto",
         max_table_bytes: int | None = None,
         backend: str = "python",
@@ -202,7 +204,7 @@ class TabularTeam:
             replay=replay,
             buffer_size=buffer_size,
             state_key=state_key,
-            max_states=max_states,
+            max_states=self.adapter.max_states,
             tables=tables,
             **algorithm_options,
         )
@@ -226,7 +228,8 @@ class TabularTeam:
         if tables == "sparse":
             self.adapter.sparse_keys()
             rows = [0] * len(self._learners)
-        self.config = replace(self.config, tables=tables)  # saved as decided
+        # saved as decided
+        self.config = replace(self.config, tables=tables, max_states=self.adapter.max_states)
         self._check_table_bytes(rows)
         for learner, count in zip(self._learners, rows, strict=True):
             learner.ensure_states(count)
@@ -304,27 +307,31 @@ class TabularTeam:
         buffers = sum(learner.buffer_bytes() for learner in self._learners)
         return sum(n * size for n, size in zip(rows, per_state, strict=True)) + buffers
 
-    def table_rows_within_budget(self, rows: int, minimum: int) -> int:
-        """The most rows up to `rows` that every learner's tables may hold within
-        ``max_table_bytes`` (sparse tables growing), at least `minimum` (else the error of
-        `_check_table_bytes`)."""
-        per_state = sum(learner.state_bytes() for learner in self._learners)
+    def table_rows_within_budget(self, rows: int, minimum: int, state_bytes: int) -> int:
+        """The most rows up to `rows` that the tables may hold within ``max_table_bytes``, at
+        `state_bytes` a state (the compiled backend's records) and full replay buffers; at
+        least `minimum`, else the error of `_check_table_bytes`."""
         buffers = sum(learner.buffer_bytes() for learner in self._learners)
-        fitting = (self.max_table_bytes - buffers) // max(per_state, 1)
+        fitting = (self.max_table_bytes - buffers) // max(state_bytes, 1)
         if fitting < minimum:
-            self._check_table_bytes([minimum] * len(self._learners))
+            self._check_table_bytes([minimum], [state_bytes], "for the robots' records")
         return int(max(minimum, min(rows, fitting)))
 
-    def _check_table_bytes(self, rows: list[int]) -> None:
-        """ValueError with the estimate when the learners' tables (`_table_bytes`) would take
-        more than ``max_table_bytes``."""
-        total = self._table_bytes(rows)
+    def _check_table_bytes(
+        self, rows: list[int], per_state: list[int] | None = None, whose: str = "for robot"
+    ) -> None:
+        """ValueError with the estimate when the learners' tables would take more than
+        ``max_table_bytes``: ``rows[k]`` states of ``per_state[k]`` bytes (default: each
+        learner's `state_bytes`) and full replay buffers."""
+        if per_state is None:
+            per_state = [learner.state_bytes() for learner in self._learners]
+        buffers = sum(learner.buffer_bytes() for learner in self._learners)
+        total = sum(n * size for n, size in zip(rows, per_state, strict=True)) + buffers
         if total <= self.max_table_bytes:
             return
-        per_state = [learner.state_bytes() for learner in self._learners]
-        buffers = sum(learner.buffer_bytes() for learner in self._learners)
+        label = (lambda k: f"{whose} {k}") if whose == "for robot" else (lambda k: whose)
         parts = [
-            f"{n:,} states x {size:,} bytes for robot {k}"
+            f"{n:,} states x {size:,} bytes {label(k)}"
             for k, (n, size) in enumerate(zip(rows, per_state, strict=True))
         ]
         if buffers:

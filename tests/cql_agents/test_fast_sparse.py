@@ -126,8 +126,9 @@ def test_table_budget_stops_growth():
     team = CQL(warehouse(), seed=0, backend="numba", **options)
     with pytest.raises(ValueError, match=r"tables would take .* max_table_bytes=200,000"):
         team.learn(50_000)
-    # (200,000 - 66,000 bytes of replay buffers) / 720 bytes a state: at most 186 states
-    assert 150 < len(team.adapter.key_tables()["hashed0"]) <= 186
+    # the kernel's records: one table shared by both robots, 256 bytes, and the 16-byte
+    # policy row: (200,000 - 66,000 bytes of replay buffers) / 272 = 492 states at most
+    assert 400 < len(team.adapter.key_tables()["hashed0"]) <= 492
 
 
 def test_three_robots_sparse_identical_to_python():

@@ -537,8 +537,15 @@ class CompiledTables:
             capacity = max(capacity, held + 3, min(SPARSE_ROWS, team.adapter.max_states + 3))
             if previous is not None:
                 capacity = max(capacity, len(previous.arrays.keys.states))
-            capacity = team.table_rows_within_budget(capacity, held + 3)
         distinct = 1 if shared else num_robots
+        if team.adapter.sparse:
+            # (two rows: numpy leaves the stride of an axis of length 1 unspecified)
+            record = state_records(2, distinct, int(width.max()), m, counts, history)[0]
+            capacity = team.table_rows_within_budget(
+                capacity,
+                held + 3,
+                record.strides[0] + 8 * num_robots,  # (+ the policy row)
+            )
         q, n_sa, n_s, hist = state_records(capacity, distinct, int(width.max()), m, counts, history)
         policy = np.full((capacity, num_robots), -1, dtype=np.int64)
         gmin = np.zeros((distinct, 2), dtype=np.int64)
@@ -1041,8 +1048,9 @@ def _reserve_rows(team, compiled: CompiledTables, algo: int, remaining: int) -> 
     limit = team.adapter.max_states
     if count > limit:
         compiled.number_new_rows()  # raises the max_states error, as the Python loop does
-    rows = team.table_rows_within_budget(min(max(2 * capacity, count + 3), limit + 3), count + 1)
-    team.compiled = CompiledTables(team, algo, remaining, rows=rows)
+    team.compiled = CompiledTables(
+        team, algo, remaining, rows=min(max(2 * capacity, count + 3), limit + 3)
+    )
     return team.compiled
 
 
