@@ -137,7 +137,7 @@ class TabularTeam:
             ``max_table_bytes``, else sparse); saved as decided.
         max_table_bytes: refuse tables (estimated as arrays, replay buffers full) larger than
             this; default `default_table_budget()`. Not saved with the model.
-        backend: "python", or "numba" for envs with an exact model (needs the ``[fast]`` extra).
+        backend: "python", or "numba" for topo_nav worlds (needs the ``[fast]`` extra).
 
     `predict` on an observation whose hashed key was never seen in training (so no table holds
     it) plays a uniformly drawn allowed action (`TabularLearner.unseen_action`); it never grows

@@ -140,3 +140,36 @@ def test_three_robots_sparse_identical_to_python():
     python = CQL(make(), seed=4, tables="sparse").learn(10_000, log_interval=1_000)
     numba = CQL(make(), seed=4, tables="sparse", backend="numba").learn(10_000, log_interval=1_000)
     assert_same(keyed(python), keyed(numba))
+
+
+@pytest.mark.parametrize("cls, shared", [(CQL, True), (JointActionQ, True), (IndependentQ, False)])
+def test_joint_action_learners_keep_one_table_in_the_kernel(cls, shared):
+    """CQL's and JointActionQ's robots update one joint-action row identically, so the kernel
+    keeps it once (a quarter of the memory with 4 robots); Python keeps a copy per robot and
+    gets the same tables back. IndependentQ's rows are each robot's own actions."""
+    python = cls(warehouse(), seed=8, tables="sparse").learn(6_000, log_interval=1_000)
+    numba = cls(warehouse(), seed=8, tables="sparse", backend="numba").learn(
+        6_000, log_interval=1_000
+    )
+    arrays = numba.compiled.arrays
+    assert (arrays.distinct == 1) is shared
+    assert (arrays.q.strides[1] == 0) is shared
+    assert_same(keyed(python), keyed(numba))
+
+
+def test_tables_that_differ_between_robots_are_kept_apart():
+    """Tables loaded with a difference between the robots (a user's edit, or learned from rewards
+    that differ) are not shared: every robot keeps its own row, as in Python."""
+
+    def make(backend):
+        team = CQL(warehouse(), seed=1, tables="dense", backend=backend)
+        tables = team.learners[1].tables()
+        tables["q"][3, 5] = 1.0
+        team.learners[1].load_tables(tables)
+        return team
+
+    python, numba = make("python"), make("numba")
+    python.learn(5_000, log_interval=1_000)
+    numba.learn(5_000, log_interval=1_000)
+    assert numba.compiled.arrays.distinct == 2
+    assert_same(snapshot(python), snapshot(numba))

@@ -1,9 +1,10 @@
 """The compiled backend (``backend="numba"``): the whole `learn` loop in numba nopython kernels.
 
-Needs the ``[fast]`` extra (``pip install "topo-nav[fast]"``) and an env with an exact tabular
-model: a topo_nav world (``env.model`` and ``env.joint_state``), or the belief wrapper around one
-(``BeliefStateWrapper(world, output="mls")`` with ``filter_noise == sensor_noise``: the sensor
-and the exact Bayes filter run compiled too). For the same seed it reproduces the Python backend
+Needs the ``[fast]`` extra (``pip install "topo-nav[fast]"``) and a topo_nav world (stepped from
+its dense model's rows when they are few, else from the robots' motion rows: no joint model is
+needed), or the belief wrapper around one (``BeliefStateWrapper(world, output="mls")`` with
+``filter_noise == sensor_noise``: the sensor and the exact Bayes filter run compiled too). Dense
+and sparse tables (``tables="sparse"``, bare worlds) both run compiled. For the same seed it reproduces the Python backend
 exactly: tables, counters, histories, random-stream states (the env's and the sensor's too), the
 belief and logger rows (all but ``wall_time``/``steps_per_second``), for CQL and every tabular
 baseline; a model can move between the backends at any step. `evaluate_compiled` runs

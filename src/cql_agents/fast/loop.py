@@ -8,7 +8,9 @@ counters of `TabularTeam.learn`. Its arguments are grouped by meaning in the nam
 (numba passes them as structs, `state.py` builds them): `Hyper`, `Env`, `Belief`, `Streams`,
 `Learners`, `Layout`, `Progress`, `Scratch`.
 
-- the learners' state is one record per joint state ``s`` (see `state.state_records`), every
+- the learners' state is one record per state key (the joint state, or with sparse tables its
+  number in order of first sight, `Keys`, `_numbered`; CQL's and JointActionQ's robots share
+  one table, a robot axis of stride 0, updated once a step: ``Learners.distinct``), every
   robot's row side by side, so the decisions and updates at ``s`` touch a few adjacent cache
   lines (4 for CQL on the maze, 2 for the baselines): ``q[s, r, a]`` (float64), ``n_sa[s, r, a]``
   and ``n_s[s, r]`` (int32, int64 when a call could overflow that) and, for CQL, the history
@@ -274,7 +276,7 @@ class Keys(NamedTuple):
 
 
 class Learners(NamedTuple):
-    """The learners' tables (`state.pack`): per-state records and per-robot arrays."""
+    """The learners' tables (`state.CompiledTables`): per-state records and per-robot arrays."""
 
     q: np.ndarray  # [s, r, a]
     n_sa: np.ndarray  # [s, r, a]

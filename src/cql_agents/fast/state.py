@@ -6,12 +6,17 @@ and `load` use) and `UniformStream.get_state()`/`set_state()`; the env's state i
 ``np_random``, the unread rest of its uniform buffer, the joint state and the step counter. A
 belief wrapper (`BeliefStateWrapper(world, output="mls")`) adds its constant tables
 (`filter_tables()`, see `belief_tables`) and its sensor and filter state (`get_sim_state()` /
-`set_sim_state()`, see `belief_state`): its Generator is read by the kernel in place. After
-`learn_compiled` the learners hold ordinary Python tables again, so `predict`, `save`/`load`
-and the Python backend continue from exactly where the kernel stopped. The kernel's arrays are
-laid out for it (one record per state, see `state_records` and `env_tables`), and the cyclic
-garbage collector is paused while the tables are converted (`_gc_paused`: the tens of thousands
-of small lists made no garbage, but collecting them cost more than the conversion itself).
+`set_sim_state()`, see `belief_state`): its Generator is read by the kernel in place. The
+team keeps the kernel's arrays between calls (``team.compiled``, a `CompiledTables`): learning
+in chunks, `evaluate_compiled` and `save` read them as they are, and reading ``team.learners``
+loads them into the Python tables, so that `predict`, the Python backend and user loops continue
+from exactly where the kernel stopped. The arrays are laid out for the kernel (one record per
+state, see `state_records`; the dense model's outcome records, `env_tables`, or the robots'
+motion rows, `motion_tables`); sparse tables number their states in a hash table (`loop.Keys`)
+and grow by doubling; CQL's and JointActionQ's robots, whose joint-action rows get the same
+updates, share one table while their tables are equal (`_shared`). The cyclic garbage collector
+is paused while tables are converted (`_gc_paused`: the tens of thousands of small lists made
+no garbage, but collecting them cost more than the conversion itself).
 
 Exact equivalence with the Python loop holds because both read every random stream (one per robot,
 one for the env, one for the sensor) in the same order and refill it in the same blocks from the
