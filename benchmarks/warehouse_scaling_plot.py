@@ -2,7 +2,8 @@
 
 Reads every ``*/summary.json`` under the run folders given (default: runs/warehouse-scaling, as
 written by ``topo-nav bench compare --env warehouse --robots 2,3 --out runs/warehouse-scaling``)
-and writes docs/warehouse_scaling.png and docs/warehouse_scaling_table.md.
+and writes docs/warehouse_scaling.png and docs/warehouse_scaling_table.md (several folders: each
+may hold a COMMIT file naming the commit its runs were measured on).
 
 Per (N, algorithm): the median and interquartile range of ``steps_to_coordination`` over the
 seeds, a run that never coordinated counted as censored at its budget (``steps``). Filled marker:
@@ -101,6 +102,7 @@ def main(argv: list[str]) -> None:
     folders = [Path(a) for a in argv] or [Path("runs/warehouse-scaling")]
     groups = load([f for f in folders if f.is_dir()])
     sizes = sorted({n for n, _ in groups})
+    intervals = {n: runs[0]["settings"]["eval_interval"] for (n, _), runs in sorted(groups.items())}
     fig, ax = plt.subplots(figsize=(7.5, 5))
     width = 0.16
     header = (
@@ -172,7 +174,9 @@ def main(argv: list[str]) -> None:
     ax.set_ylabel("steps to coordination")
     ax.set_title(
         "warehouse_v0: steps to coordination (median, IQR; hollow = censored at budget, "
-        "dotted = budget;\nresolution = the evaluation interval: 15,000 steps at N=2, 50,000 at N=3)",
+        "dotted = budget;\nresolution = the evaluation interval: "
+        + ", ".join(f"{every:,} at N={n}" for n, every in intervals.items())
+        + ")",
         fontsize=9,
     )
     ax.legend(fontsize=8, loc="upper left")

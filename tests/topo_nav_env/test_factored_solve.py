@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import importlib.util
 import logging
-import resource
-import time
 
 import numpy as np
 import pytest
@@ -166,21 +164,15 @@ def test_v_star_over_the_dense_budget_comes_from_the_factored_solver(caplog):
     assert "solved by factored value iteration needs about" in caplog.text
 
 
-@pytest.mark.slow
-def test_four_robots_on_the_warehouse_within_the_budget(capsys):
-    """The dense model (about 400 GiB) is refused; factored value iteration solves the game
-    within the default budget (about 2 minutes, 1.5 GB with numba)."""
-    env = warehouse_v0.parallel_env(num_robots=4)
+def test_four_robots_on_a_warehouse_beyond_the_dense_budget():
+    """4 robots on a 2-aisle warehouse: the dense model (~18 GiB) is refused, factored value
+    iteration solves the game in seconds (the default 4-aisle one, 2,085,136 states: ~2
+    minutes and 1.5 GB with numba, `benchmarks/factored_ground_truth.py`)."""
+    env = warehouse_v0.parallel_env(num_robots=4, aisles=2)
     assert env.unwrapped.model_within_budget() is None
     game = FactoredGame.of(env)
-    started = time.perf_counter()
     values = factored.optimal_values(env)
-    elapsed = time.perf_counter() - started
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     assert registry.optimal_value(env) == values[game.start_state]
-    with capsys.disabled():
-        print(f"\n4-robot warehouse: V*(start) = {values[game.start_state]!r}, {elapsed:.0f} s, "
-              f"peak RSS {peak:.2f} GiB")  # fmt: skip
     # V* satisfies the Bellman equation on states of every kind (an independent enumeration)
     rng = np.random.default_rng(0)
     states = np.concatenate([[game.start_state], rng.choice(game.num_states, 200, replace=False)])
