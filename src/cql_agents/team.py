@@ -65,6 +65,7 @@ from cql_agents.streams import BLOCK, UniformStream
 
 BACKENDS = ("python", "numba")
 _ABSENT = object()  # marks an agent without an observation
+SAVE_LEVEL = 1  # zlib level of saved models: tables of millions of states in seconds, not minutes
 META_SHARE = 8  # a model file's metadata may declare max_table_bytes / META_SHARE bytes (its
 # numpy string takes 4 bytes a character, the parsed JSON several times that)
 
@@ -700,15 +701,22 @@ class TabularTeam:
             "logger": self.logger.records,
             "state_keys": self.adapter.key_tables(),
         }
-        arrays = {"meta": np.array(json.dumps(meta, default=_json_default))}
-        for k, learner in enumerate(self._learners):
-            tables = self.compiled.tables(k) if self.compiled is not None else learner.tables()
-            for name, table in tables.items():
-                arrays[f"robot{k}/{name}"] = table
-        with open(path, "wb") as handle:
-            # mypy matches **arrays against savez_compressed's `allow_pickle: bool` keyword; the
-            # names here are "meta" and "robot<k>/<table>", never "allow_pickle"
-            np.savez_compressed(handle, **arrays)  # type: ignore[arg-type]
+        # CQL's and JointActionQ's robots whose tables the compiled backend keeps as one are
+        # written once (`load` gives every robot that table)
+        shared = self.compiled is not None and self.compiled.arrays.distinct == 1
+        if shared:
+            meta["shared_tables"] = True
+        # written member by member, tables in blocks of rows: no copy of the whole tables
+        with (
+            open(path, "wb") as handle,
+            zipfile.ZipFile(handle, "w", zipfile.ZIP_DEFLATED, compresslevel=SAVE_LEVEL) as archive,
+        ):
+            _write_npy(archive, "meta", np.array(json.dumps(meta, default=_json_default)))
+            for k, learner in enumerate(self._learners[: 1 if shared else None]):
+                compiled = self.compiled
+                tables = compiled.tables(k, lazy=True) if compiled is not None else learner.tables()
+                for name, table in tables.items():
+                    _write_npy(archive, f"robot{k}/{name}", table)
 
     @classmethod
     def load(cls, path: str | Path, env: Any, **overrides) -> TabularTeam:
@@ -805,9 +813,19 @@ class TabularTeam:
         unexpected = sorted(file.names() - {"meta"} - {n for spec in specs for n in spec})
         if unexpected:
             raise ValueError(f"it holds arrays this {type(self).__name__} has not: {unexpected}")
+        shared = meta["shared_tables"]
+        if shared and (len(self.learners) == 1 or not type(self.learners[0]).joint_table):
+            raise ValueError("its shared_tables flag is set, but these learners' tables differ")
+        if shared and any(not name.startswith(("meta", "robot0/")) for name in file.names()):
+            raise ValueError("its shared_tables flag is set, but it holds other robots' tables")
+        first: dict[str, np.ndarray] | None = None
         for k, (learner, spec) in enumerate(zip(self.learners, specs, strict=True)):
             prefix = f"robot{k}/"
-            tables = {name[len(prefix) :]: file.read(name, spec[name]) for name in spec}
+            if shared and first is not None:  # the robots' one table (`save`), read once
+                tables = dict(zip((n[len(prefix) :] for n in spec), first.values(), strict=True))
+            else:
+                tables = {name[len(prefix) :]: file.read(name, spec[name]) for name in spec}
+                first = tables
             learner.check_tables(tables, prefix)
             learner.load_tables(tables)
         for name, streams in (
@@ -886,8 +904,9 @@ def _check_meta(meta: Any) -> dict:
     hyperparameters' values and the streams' states are checked where they are used."""
     if not isinstance(meta, dict):
         raise ValueError("its metadata is not a JSON object")
-    meta = {"state_keys": {}, **meta}
+    meta = {"state_keys": {}, "shared_tables": False, **meta}
     expected = {
+        "shared_tables": bool,
         "class": str,
         "hyperparameters": dict,
         "signature": dict,
@@ -900,7 +919,7 @@ def _check_meta(meta: Any) -> dict:
     for name, kind in expected.items():
         if name not in meta:
             raise ValueError(f"its metadata lacks {name}")
-        if not isinstance(meta[name], kind) or isinstance(meta[name], bool):
+        if not isinstance(meta[name], kind) or (isinstance(meta[name], bool) and kind is not bool):
             raise ValueError(f"its metadata's {name} is not a JSON {kind.__name__}")
     if not 0 <= meta["num_timesteps"] <= MAX_COUNT:
         raise ValueError(f"its metadata's num_timesteps is {meta['num_timesteps']}")
@@ -909,6 +928,18 @@ def _check_meta(meta: Any) -> dict:
         if not isinstance(row, dict) or not all(isinstance(v, scalar) for v in row.values()):
             raise ValueError(f"its metadata's logger row {i} is not an object of numbers")
     return meta
+
+
+def _write_npy(archive: zipfile.ZipFile, name: str, array: Any) -> None:
+    """`array` as member ``name.npy`` of `archive` (what `np.savez` writes), streamed: a lazy
+    table (`cql_agents.fast.state.BlockTable`) block of rows by block of rows."""
+    dtype, shape = np.dtype(array.dtype), tuple(array.shape)
+    with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+        header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False}
+        np.lib.format.write_array_header_2_0(member, {**header, "shape": shape})
+        blocks = array.blocks() if hasattr(array, "blocks") else [np.asarray(array)]
+        for block in blocks:
+            member.write(np.ascontiguousarray(block, dtype=dtype).tobytes())
 
 
 def _set_stream(stream: UniformStream, state: Any, name: str) -> None:

@@ -97,12 +97,16 @@ def test_save_from_the_kernels_tables_loads_on_either_backend(tmp_path):
     numba.save(tmp_path / "numba.npz")
     assert numba.compiled is not None
     with np.load(tmp_path / "python.npz") as a, np.load(tmp_path / "numba.npz") as b:
-        assert sorted(a.files) == sorted(b.files)
-        for name in a.files:
-            if name == "meta":  # equal but for the log's timing columns
-                assert_same(untimed(a[name]), untimed(b[name]))
+        # the robots' one table is written once (robot0/...) with meta's shared_tables flag
+        assert sorted(b.files) == sorted(n for n in a.files if not n.startswith("robot1/"))
+        for name in b.files:
+            if name == "meta":  # equal but for the log's timing columns and the flag
+                assert_same({**untimed(a[name]), "shared_tables": True}, untimed(b[name]))
             else:
                 assert_same(a[name].tolist(), b[name].tolist())
+        robot1 = {n.removeprefix("robot1/"): a[n].tolist() for n in a.files if "robot1/" in n}
+        robot0 = {n.removeprefix("robot0/"): a[n].tolist() for n in a.files if "robot0/" in n}
+        assert_same(robot0, robot1)  # (what the flag stands for)
     on_python = JointActionQ.load(tmp_path / "numba.npz", warehouse())
     on_numba = JointActionQ.load(tmp_path / "python.npz", warehouse(), backend="numba")
     on_python.learn(4_000, log_interval=1_000)
@@ -173,3 +177,24 @@ def test_tables_that_differ_between_robots_are_kept_apart():
     numba.learn(5_000, log_interval=1_000)
     assert numba.compiled.arrays.distinct == 2
     assert_same(snapshot(python), snapshot(numba))
+
+
+def test_a_shared_tables_flag_that_does_not_fit_is_refused(tmp_path):
+    """A crafted flag (on IndependentQ's own-action tables, or beside other robots' arrays) is
+    an error naming it, never a silent choice of tables."""
+
+    def flagged(team, name):
+        team.save(tmp_path / "saved.npz")
+        with np.load(tmp_path / "saved.npz") as data:
+            files = {key: data[key] for key in data.files}
+        meta = json.loads(str(files["meta"]))
+        files["meta"] = np.array(json.dumps({**meta, "shared_tables": True}))
+        np.savez(tmp_path / name, **files)
+        return tmp_path / name
+
+    path = flagged(IndependentQ(warehouse(), seed=3, tables="sparse").learn(2_000), "iq.npz")
+    with pytest.raises(ValueError, match="shared_tables flag is set, but these learners"):
+        IndependentQ.load(path, warehouse())
+    path = flagged(CQL(warehouse(), seed=3, tables="sparse").learn(2_000), "cql.npz")
+    with pytest.raises(ValueError, match="holds other robots' tables"):
+        CQL.load(path, warehouse())

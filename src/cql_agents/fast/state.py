@@ -638,25 +638,26 @@ class CompiledTables:
         room = self.arrays.ring.s.shape[1]
         return room >= min(self.robots[0].buffer.capacity, added + total_timesteps)
 
-    def tables(self, r: int) -> dict[str, np.ndarray]:
-        """Robot r's tables as `TabularLearner.tables()` gives them (views where possible)."""
-        arrays, rows = self.arrays, self.rows
-        w = int(self.layout.width[r])
-        tables = {
-            "q": arrays.q[:rows, r, :w],
-            "n_sa": arrays.n_sa[:rows, r, :w].astype(np.int64),
-            "n_s": arrays.n_s[:rows, r].astype(np.int64),
+    def tables(self, r: int, lazy: bool = False) -> dict[str, Any]:
+        """Robot r's tables as `TabularLearner.tables()` gives them; `lazy`: the per-state ones
+        as `BlockTable`s (read block by block: `TabularTeam.save` streams them)."""
+        arrays, rows, w = self.arrays, self.rows, int(self.layout.width[r])
+        per_state = {
+            "q": (arrays.q[:rows, r, :w], None),
+            "n_sa": (arrays.n_sa[:rows, r, :w], None),
+            "n_s": (arrays.n_s[:rows, r], None),
         }
         if self.algo == loop.CQL:
-            hist = arrays.hist[:rows, r].astype(np.int64)
-            m = hist.shape[1] - 2
-            start, length = hist[:, :1], hist[:, 1:2]
-            ordered = np.take_along_axis(hist[:, 2:], (start + np.arange(m)) % m, axis=1)
-            ordered[np.arange(m) >= length] = -1
-            tables["history"] = ordered
-            tables["global_min"] = arrays.gmin[r].copy()
+            per_state["history"] = (arrays.hist[:rows, r], _ordered_history)
         if self.algo == loop.DISTRIBUTED_Q:
-            tables["policy"] = arrays.policy[:rows, r]
+            per_state["policy"] = (arrays.policy[:rows, r], None)
+        tables: dict[str, Any] = {}
+        for name, (view, convert) in per_state.items():
+            dtype = np.float64 if name == "q" else np.int64
+            table = BlockTable(view, dtype, convert)
+            tables[name] = table if lazy else np.asarray(table)
+        if self.algo == loop.CQL:
+            tables["global_min"] = arrays.gmin[r].copy()
         if self.robots[r].replay:
             counters = arrays.counters[r]
             held = min(int(counters[0]), arrays.ring.s.shape[1])
@@ -688,6 +689,37 @@ class CompiledTables:
                 learner.load_tables(self.tables(r))
             learner.explored = bool(self.arrays.explored[r])
         _set_streams([learner.stream for learner in self.robots], self.streams)
+
+
+class BlockTable:
+    """A per-state table of the kernel's records as `TabularLearner.tables()` has it (`dtype`,
+    `convert`: a block's rows to the table's), read `COPY_ROWS` rows at a time (`blocks`) or
+    whole (``np.asarray``)."""
+
+    def __init__(self, view: np.ndarray, dtype, convert: Callable | None = None) -> None:
+        self.view, self.dtype, self.convert = view, np.dtype(dtype), convert
+        tail = convert(view[:0]).shape[1:] if convert is not None else view.shape[1:]
+        self.shape = (len(view), *tail)
+
+    def blocks(self):
+        for start in range(0, max(len(self.view), 1), COPY_ROWS):
+            block = self.view[start : start + COPY_ROWS]
+            yield (self.convert(block) if self.convert is not None else block).astype(self.dtype)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        whole = np.concatenate(list(self.blocks())) if len(self.view) else np.zeros(self.shape)
+        return whole.astype(dtype or self.dtype, copy=False)
+
+
+def _ordered_history(hist: np.ndarray) -> np.ndarray:
+    """History rings ``[start, length, entries...]`` as rows of entries, oldest first, -1 after
+    the last (`CoordinatedQLearner.tables`)."""
+    hist = hist.astype(np.int64)
+    m = hist.shape[1] - 2
+    start, length = hist[:, :1], hist[:, 1:2]
+    ordered = np.take_along_axis(hist[:, 2:], (start + np.arange(m)) % m, axis=1)
+    ordered[np.arange(m) >= length] = -1
+    return ordered
 
 
 def _shared(algo: int, tables: list[dict]) -> bool:
