@@ -10,7 +10,8 @@ seeds, a run that never coordinated counted as censored at its budget (``steps``
 the median is a real coordination step; hollow marker at the budget: most seeds never coordinated
 (the median is censored). Small dots are the seeds (hollow: censored). The annotation k/n is the
 fraction of seeds that coordinated (first periodic evaluation with success >= 99% and return
->= 98% of V*; without V*, for N = 4, success >= 99% only).
+>= 98% of V*). A ``.json`` argument adds the CQL runs of ``warehouse_four_robots.py`` (its
+evaluations: 100 episodes every ``--eval-every`` steps), with V* from factored value iteration.
 """
 
 from __future__ import annotations
@@ -42,10 +43,47 @@ COLOURS = {
 }
 
 
+def four_robot_runs(path: Path) -> list[dict]:
+    """The runs of `warehouse_four_robots.py` (its JSON) as summaries: coordinated at the first
+    evaluation (of its 100 episodes) with success >= 99% and return >= 98% of V*, V* from
+    factored value iteration (about 2 minutes for 4 robots)."""
+    from topo_nav_env import factored, warehouse_v0
+
+    data = json.loads(path.read_text())
+    args = data["args"]
+    env = warehouse_v0.parallel_env(num_robots=args["robots"])
+    v_star = float(factored.optimal_values(env)[env.unwrapped.dynamics.start_state])
+    commit = path.with_suffix(".commit")
+    runs = []
+    for run in data["runs"]:
+        passed = [step for step, ok, ret in run["curve"] if ok >= 0.99 and ret >= 0.98 * v_star]
+        step, success, ret = run["curve"][-1]
+        runs.append(
+            {
+                "steps": args["steps"],
+                "steps_to_coordination": passed[0] if passed else None,
+                "coordinated": success >= 0.99 and ret >= 0.98 * v_star,
+                "final_evaluation": {
+                    "success_rate": success,
+                    "mean_discounted_return": ret,
+                    "return_ratio": ret / v_star,
+                },
+                "optimal_value": v_star,
+                "steps_per_second": run["steps_per_second"],
+                "settings": {"backend": "numba", "eval_interval": args["eval_every"]},
+                "commit": commit.read_text().strip() if commit.exists() else "?",
+            }
+        )
+    return runs
+
+
 def load(folders: list[Path]) -> dict[tuple[int, str], list[dict]]:
-    """Summaries grouped by (robots, algo), warehouse runs only."""
+    """Summaries grouped by (robots, algo), warehouse runs only (a ``.json`` path: the CQL runs
+    of `warehouse_four_robots.py`)."""
     groups: dict[tuple[int, str], list[dict]] = defaultdict(list)
-    for folder in folders:
+    for path in [f for f in folders if f.suffix == ".json"]:
+        groups[(json.loads(path.read_text())["args"]["robots"], "cql")] += four_robot_runs(path)
+    for folder in [f for f in folders if f.is_dir()]:
         marker = folder / "COMMIT"  # the commit the folder's runs were measured on
         commit = marker.read_text().strip() if marker.exists() else "?"
         for path in sorted(folder.glob("*/summary.json")):
@@ -100,7 +138,7 @@ def row(n: int, algo: str, runs: list[dict]) -> str:
 
 def main(argv: list[str]) -> None:
     folders = [Path(a) for a in argv] or [Path("runs/warehouse-scaling")]
-    groups = load([f for f in folders if f.is_dir()])
+    groups = load([f for f in folders if f.is_dir() or f.suffix == ".json"])
     sizes = sorted({n for n, _ in groups})
     intervals = {n: runs[0]["settings"]["eval_interval"] for (n, _), runs in sorted(groups.items())}
     fig, ax = plt.subplots(figsize=(7.5, 5))

@@ -271,7 +271,7 @@ class Keys(NamedTuple):
     on: bool
     slots: np.ndarray  # int64 [2 ** b]: 1 + the row whose state hashes there (0: empty)
     states: np.ndarray  # int64 [capacity]: each row's joint state
-    count: np.ndarray  # int64 [1]: rows held
+    held: np.ndarray  # int64 [1]: rows held
     q_init: float  # a new row's Q-values
 
 
@@ -623,7 +623,7 @@ def _row(state, keys):
 @njit(cache=True, _nrt=False)
 def rehash(keys):
     """Fill ``keys.slots`` (zeroed) from the rows' states (after the tables grew)."""
-    for row in range(keys.count[0]):
+    for row in range(keys.held[0]):
         keys.slots[_slot(keys, keys.states[row])] = row + 1
 
 
@@ -638,8 +638,8 @@ def _numbered(state, hyper, learners, layout):
     i = _slot(keys, state)
     if keys.slots[i] != 0:
         return keys.slots[i] - 1
-    row = keys.count[0]
-    keys.count[0] = row + 1
+    row = keys.held[0]
+    keys.held[0] = row + 1
     keys.slots[i] = row + 1
     keys.states[row] = state
     q, n_sa, n_s, gmin = learners.q, learners.n_sa, learners.n_s, learners.gmin
@@ -1084,7 +1084,7 @@ def _observe(r, s, joint, reward, s2, terminated, hyper, learners, layout, strea
     q, n_sa = learners.q, learners.n_sa
     if algo == CQL and hyper.epsilon_global:
         keys = learners.keys
-        held = keys.count[0] if keys.on else n_sa.shape[0]
+        held = keys.held[0] if keys.on else n_sa.shape[0]
         _global_min_observe(r, s, c, n_sa, learners.gmin, width, held)
     n_sa[s, r, c] += 1
     learners.n_s[s, r] += 1
@@ -1405,7 +1405,7 @@ def run(n_steps, hyper, env, belief, streams, learners, layout, progress, scratc
     # (a state is numbered when observed: a caller's reset() just before leaves it to us)
     key = bints[B_MLS] if belief.on else _numbered(s, hyper, learners, layout)
     while done < n_steps:
-        if keys.on and keys.count[0] + 2 > keys.states.shape[0]:
+        if keys.on and keys.held[0] + 2 > keys.states.shape[0]:
             break  # a step numbers at most two states (the next and a reset's): grow first
         joint = _decide_team(
             s, key, True, hyper.speculate, hyper, env, learners, layout, streams, scratch

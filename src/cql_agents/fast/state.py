@@ -624,7 +624,7 @@ class CompiledTables:
     def rows(self) -> int:
         """The states the tables hold."""
         keys = self.arrays.keys
-        return int(keys.count[0]) if keys.on else len(self.arrays.q)
+        return int(keys.held[0]) if keys.on else len(self.arrays.q)
 
     def fits(self, total_timesteps: int) -> bool:
         """Whether the counts' integer type and the replay rings take `total_timesteps` more
@@ -642,7 +642,7 @@ class CompiledTables:
         """Robot r's tables as `TabularLearner.tables()` gives them; `lazy`: the per-state ones
         as `BlockTable`s (read block by block: `TabularTeam.save` streams them)."""
         arrays, rows, w = self.arrays, self.rows, int(self.layout.width[r])
-        per_state = {
+        per_state: dict[str, tuple[np.ndarray, Callable | None]] = {
             "q": (arrays.q[:rows, r, :w], None),
             "n_sa": (arrays.n_sa[:rows, r, :w], None),
             "n_s": (arrays.n_s[:rows, r], None),
@@ -679,7 +679,7 @@ class CompiledTables:
         """Number, in the team's state keys, the rows the kernel added (sparse tables)."""
         keys = self.arrays.keys
         if keys.on:
-            self.team.adapter.number_joint_states(keys.states[: keys.count[0]])
+            self.team.adapter.number_joint_states(keys.states[: keys.held[0]])
 
     def write_back(self) -> None:
         """Load the tables, streams and flags into the Python learners."""
@@ -751,7 +751,7 @@ def _keys(team, capacity: int) -> loop.Keys:
     states = adapter.sparse_joint_states()
     keys = _empty_keys(capacity, float(team.config.q_init))
     keys.states[: len(states)] = states
-    keys.count[0] = len(states)
+    keys.held[0] = len(states)
     loop.rehash(keys)
     return keys
 
@@ -773,9 +773,9 @@ def _grown_keys(keys: loop.Keys, capacity: int) -> loop.Keys:
     if capacity <= len(keys.states):
         return keys
     grown = _empty_keys(capacity, keys.q_init)
-    count = int(keys.count[0])
+    count = int(keys.held[0])
     grown.states[:count] = keys.states[:count]
-    grown.count[0] = count
+    grown.held[0] = count
     loop.rehash(grown)
     return grown
 
@@ -1079,7 +1079,7 @@ def _reserve_rows(team, compiled: CompiledTables, algo: int, remaining: int) -> 
     checks (the current one, a step's next state and a reset's); the error `TabularTeam` raises
     when neither allows the rows."""
     keys = compiled.arrays.keys
-    count, capacity = int(keys.count[0]), len(keys.states)
+    count, capacity = int(keys.held[0]), len(keys.states)
     if not keys.on or count + 3 <= capacity:
         return compiled
     limit = team.adapter.max_states
