@@ -819,6 +819,7 @@ class TabularTeam:
         if shared and any(not name.startswith(("meta", "robot0/")) for name in file.names()):
             raise ValueError("its shared_tables flag is set, but it holds other robots' tables")
         first: dict[str, np.ndarray] | None = None
+        loaded = []
         for k, (learner, spec) in enumerate(zip(self.learners, specs, strict=True)):
             prefix = f"robot{k}/"
             if shared and first is not None:  # the robots' one table (`save`), read once
@@ -827,7 +828,11 @@ class TabularTeam:
                 tables = {name[len(prefix) :]: file.read(name, spec[name]) for name in spec}
                 first = tables
             learner.check_tables(tables, prefix)
-            learner.load_tables(tables)
+            loaded.append(tables)
+        compiled = self.backend == "numba" and self._compiles()
+        if not compiled:  # (the compiled backend takes the arrays as they are, below)
+            for learner, tables in zip(self.learners, loaded, strict=True):
+                learner.load_tables(tables)
         for name, streams in (
             ("streams", [learner.stream for learner in self.learners]),
             ("predict_streams", self.predict_streams),
@@ -838,6 +843,20 @@ class TabularTeam:
                 _set_stream(stream, state, f"{name}[{k}]")
         self.num_timesteps = meta["num_timesteps"]
         self.logger.records = meta["logger"]
+        if compiled:  # straight into the kernel's arrays: no Python lists of a big table
+            from cql_agents.fast.state import compiled_tables
+
+            self.compiled = compiled_tables(self, loaded)
+
+    def _compiles(self) -> bool:
+        """Whether the compiled backend can take this team's tables (else `learn` says why)."""
+        from cql_agents.fast.state import check_env
+
+        try:
+            check_env(self)
+        except (ValueError, NotImplementedError):
+            return False
+        return True
 
 
 # what reading a model file may raise on a corrupt or crafted one (and the checks' ValueError)

@@ -198,3 +198,24 @@ def test_a_shared_tables_flag_that_does_not_fit_is_refused(tmp_path):
     path = flagged(CQL(warehouse(), seed=3, tables="sparse").learn(2_000), "cql.npz")
     with pytest.raises(ValueError, match="holds other robots' tables"):
         CQL.load(path, warehouse())
+
+
+def test_loading_for_the_compiled_backend_keeps_the_file_in_the_kernels_arrays(tmp_path):
+    """``load(..., backend="numba")`` puts the file's tables straight into the kernel's arrays
+    (a 4-robot table would not fit as Python lists); learning and evaluation go on from them
+    exactly as from the Python-loaded model."""
+    CQL(warehouse(), seed=6, tables="sparse").learn(6_000, log_interval=1_000).save(
+        tmp_path / "m.npz"
+    )
+    on_numba = CQL.load(tmp_path / "m.npz", warehouse(), backend="numba")
+    assert on_numba.compiled is not None
+    assert on_numba._learners[0].q == []  # noqa: SLF001  (nothing converted to Python lists)
+    on_python = CQL.load(tmp_path / "m.npz", warehouse())
+    got = evaluate_compiled(on_numba, warehouse(), 10, seed=1)
+    expected = evaluate(on_python, warehouse(), episodes=10, seed=1, reseed=False)
+    assert expected.mean_discounted_return == pytest.approx(
+        got["discounted_return"].mean(), abs=1e-12
+    )
+    on_numba.learn(3_000, log_interval=1_000)
+    on_python.learn(3_000, log_interval=1_000)
+    assert_same(keyed(on_python), keyed(on_numba))

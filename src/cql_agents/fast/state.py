@@ -510,19 +510,27 @@ class CompiledTables:
     (`write_back`)."""
 
     def __init__(
-        self, team, algo: int, total_timesteps: int, replay: bool = True, rows: int = 0
+        self,
+        team,
+        algo: int,
+        total_timesteps: int,
+        replay: bool = True,
+        rows: int = 0,
+        tables: list[dict[str, np.ndarray]] | None = None,
     ) -> None:
         """The team's tables packed for a call of `total_timesteps` steps (`replay`: with the
         replay rings), with room for `rows` states; a kept `team.compiled` is copied as it is
-        (tables grown, counts widened), else the Python learners' tables are converted."""
+        (tables grown, counts widened), else `tables` (checked ones, as `tables()` gives
+        them: a loaded file's) or the Python learners' tables are converted."""
         robots = _robots(team)
         previous = team.compiled
         self.team, self.robots, self.algo = team, robots, algo
         num_robots, num_joint = len(robots), robots[0].num_joint
         width = np.array([learner.width for learner in robots], dtype=np.int64)
         if previous is None:
-            with _gc_paused():
-                tables = [learner.tables() for learner in robots]
+            if tables is None:
+                with _gc_paused():
+                    tables = [learner.tables() for learner in robots]
             held = len(tables[0]["q"])
             largest = max(int(t[key].max(initial=0)) for t in tables for key in ("n_sa", "n_s"))
             # CQL's and JointActionQ's robots update one joint-action row identically (one
@@ -555,6 +563,7 @@ class CompiledTables:
         policy = np.full((capacity, num_robots), -1, dtype=np.int64)
         gmin = np.zeros((distinct, 2), dtype=np.int64)
         if previous is None:
+            assert tables is not None  # (read above)
             for r, t in enumerate(tables[:distinct]):
                 q[:held, r, : width[r]] = t["q"]
                 n_sa[:held, r, : width[r]] = t["n_sa"]
@@ -720,6 +729,12 @@ def _ordered_history(hist: np.ndarray) -> np.ndarray:
     ordered = np.take_along_axis(hist[:, 2:], (start + np.arange(m)) % m, axis=1)
     ordered[np.arange(m) >= length] = -1
     return ordered
+
+
+def compiled_tables(team, tables: list[dict[str, np.ndarray]]) -> CompiledTables:
+    """The kept kernel arrays of a team whose (checked) `tables` were just read from a file
+    (`TabularTeam.load` with ``backend="numba"``): its Python learners stay empty until read."""
+    return CompiledTables(team, _algorithm(team), 0, tables=tables)
 
 
 def _shared(algo: int, tables: list[dict]) -> bool:
