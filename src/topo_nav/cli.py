@@ -31,9 +31,9 @@ from pathlib import Path
 from typing import Any
 
 from cql_agents.config import PRESETS
-from cql_agents.metrics import evaluate
 from topo_nav import plots, registry
 from topo_nav.episode import OptimalPolicy, play
+from topo_nav.evaluation import evaluate_as_run
 from topo_nav.experiments import run_experiment
 from topo_nav.registry import ALGOS, ENVS, UnknownName
 from topo_nav.run_files import check_writable
@@ -352,7 +352,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
     env = env_fn()
     _check_team(args, env)
     v_star = registry.optimal_value(env)
-    result = evaluate(policy, env, episodes=args.episodes, seed=args.seed)
+    result = evaluate_as_run(policy, env, args.episodes, args.seed, summary.settings)
     ratio = (
         f" = {result.mean_discounted_return / v_star:.3f} V* (V* = {v_star:.3f})" if v_star else ""
     )

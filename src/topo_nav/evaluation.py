@@ -62,7 +62,12 @@ def reference_results(
     }
 
 
-def _evaluate(policy: Any, env: Any, episodes: int, seed: int, settings: RunSettings) -> Evaluation:
+def evaluate_as_run(
+    policy: Any, env: Any, episodes: int, seed: int, settings: RunSettings
+) -> Evaluation:
+    """`episodes` greedy episodes of `policy` on `env` as the run of `settings` evaluates them:
+    compiled (`evaluate_compiled`, its episodes continuing one stream) for a compiled tabular
+    run, else `cql_agents.metrics.evaluate` (episode i reseeded with seed + i)."""
     if not compiled(settings):
         return evaluate(policy, env, episodes=episodes, seed=seed)
     from cql_agents.fast import evaluate_compiled  # the [fast] extra: numba
@@ -116,7 +121,7 @@ class Evaluator:
     def periodic(self, step: int, policy: Any) -> None:
         """Evaluate `policy` at `step` on the periodic episodes and record its row."""
         tick = time.perf_counter()
-        result = _evaluate(
+        result = evaluate_as_run(
             policy, self.env, self.settings["eval_episodes"], EVAL_SEED, self.settings
         )
         self.time += time.perf_counter() - tick
@@ -129,7 +134,7 @@ class Evaluator:
     def final(self, policy: Any) -> Evaluation:
         """Evaluate `policy` on the final evaluation's episodes."""
         tick = time.perf_counter()
-        result = _evaluate(
+        result = evaluate_as_run(
             policy, self.env, self.settings["final_episodes"], FINAL_SEED, self.settings
         )
         self.time += time.perf_counter() - tick

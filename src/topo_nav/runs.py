@@ -14,6 +14,7 @@ sha256, and the map file it was trained on (option ``map``) still has the record
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 import platform
@@ -260,7 +261,11 @@ def load_run(
     env_options, _, _ = registry.split_options(spec.options_dict)
     env_fn = registry.make_env_fn(spec.env, env_options, robots=spec.robots, **env_kwargs)
     if family == "tabular":
-        policy = registry.tabular_class(spec.algo).load(path, env_fn())
+        # on the backend it was trained on: a compiled run's tables stay the kernel's arrays
+        backend = summary.settings.get("backend", "python")
+        if backend == "numba" and importlib.util.find_spec("numba") is None:
+            backend = "python"
+        policy = registry.tabular_class(spec.algo).load(path, env_fn(), backend=backend)
     else:
         policy = registry.load_sb3(path, env_fn)
     return summary, policy, env_fn
