@@ -130,9 +130,9 @@ def test_table_budget_stops_growth():
     team = CQL(warehouse(), seed=0, backend="numba", **options)
     with pytest.raises(ValueError, match=r"tables would take .* max_table_bytes=200,000"):
         team.learn(50_000)
-    # the kernel's records: one table shared by both robots, 256 bytes, and the 16-byte
-    # policy row: (200,000 - 66,000 bytes of replay buffers) / 272 = 492 states at most
-    assert 400 < len(team.adapter.key_tables()["hashed0"]) <= 492
+    # the kernel's records: one table shared by both robots, 256 bytes a state:
+    # (200,000 - 66,000 bytes of replay buffers) / 256 = 523 states at most
+    assert 400 < len(team.adapter.key_tables()["hashed0"]) <= 523
 
 
 def test_three_robots_sparse_identical_to_python():

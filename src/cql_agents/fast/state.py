@@ -65,7 +65,6 @@ SCHEDULE_SIZE = 4096  # visit counts whose schedule values the kernel looks up i
 # action's +15%; IndependentQ none (after the first robot's choice: +-0, every one's: -30%)
 SPECULATE = {loop.CQL: loop.SPECULATE_LAST, loop.CENTRAL_Q: loop.SPECULATE_ALL}
 RECORD_ALIGN = 64  # bytes: state records start on a cache line
-SPARSE_ROWS = 1024  # the rows sparse tables first get (then doubled as needed)
 COPY_ROWS = 1 << 16  # rows copied at a time when the kept tables grow (bounded temporaries)
 
 
@@ -546,8 +545,11 @@ class CompiledTables:
         m = robots[0].m if algo == loop.CQL else 1
         history = _small_int(max(m, num_joint - 1)) if algo == loop.CQL else None
         capacity = max(held, rows)
-        if team.adapter.sparse:  # room to grow into (`_reserve_rows` grows it further)
-            capacity = max(capacity, held + 3, min(SPARSE_ROWS, team.adapter.max_states + 3))
+        if team.adapter.sparse:
+            # rows for every state max_states allows, within the budget: zeroed memory that the
+            # system lends page by page as the rows are first written, so that nothing is
+            # copied as the tables grow (`_reserve_rows` grows them when the budget held less)
+            capacity = max(capacity, held + 3, team.adapter.max_states + 3)
             if previous is not None:
                 capacity = max(capacity, len(previous.arrays.keys.states))
         distinct = 1 if shared else num_robots
@@ -557,10 +559,12 @@ class CompiledTables:
             capacity = team.table_rows_within_budget(
                 capacity,
                 held + 3,
-                record.strides[0] + 8 * num_robots,  # (+ the policy row)
+                record.strides[0] + (8 * num_robots if algo == loop.DISTRIBUTED_Q else 0),
             )
         q, n_sa, n_s, hist = state_records(capacity, distinct, int(width.max()), m, counts, history)
-        policy = np.full((capacity, num_robots), -1, dtype=np.int64)
+        # DistributedQ's policy (-1: none yet); a stub for the others, which never read it
+        policy_rows = capacity if algo == loop.DISTRIBUTED_Q else 1
+        policy = np.full((policy_rows, num_robots), -1, dtype=np.int64)
         gmin = np.zeros((distinct, 2), dtype=np.int64)
         if previous is None:
             assert tables is not None  # (read above)
@@ -586,7 +590,7 @@ class CompiledTables:
                 n_s[rows_] = old.n_s[rows_, :distinct]
                 if algo == loop.CQL:
                     hist[rows_] = old.hist[rows_, :distinct]
-            policy[:held] = old.policy[:held]
+            policy[: min(held, policy_rows)] = old.policy[: min(held, policy_rows)]
             gmin[:] = old.gmin[:distinct]
             ring, counters = _grown_ring(
                 robots[0], old, distinct, total_timesteps if replay else None
