@@ -3,7 +3,8 @@
 Reads every ``*/summary.json`` under the run folders given (default: runs/warehouse-scaling, as
 written by ``topo-nav bench compare --env warehouse --robots 2,3 --out runs/warehouse-scaling``)
 and writes docs/warehouse_scaling.png and docs/warehouse_scaling_table.md (several folders: each
-may hold a COMMIT file naming the commit its runs were measured on).
+may hold a COMMIT file naming the commit its runs were measured on), and for a ``.json`` of
+``warehouse_four_robots.py`` its seeds' curves, docs/warehouse_four_robots.png.
 
 Per (N, algorithm): the median and interquartile range of ``steps_to_coordination`` over the
 seeds, a run that never coordinated counted as censored at its budget (``steps``). Filled marker:
@@ -16,6 +17,7 @@ evaluations: 100 episodes every ``--eval-every`` steps), with V* from factored v
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from collections import defaultdict
@@ -43,16 +45,46 @@ COLOURS = {
 }
 
 
+@functools.cache
+def optimal_value(robots: int) -> float:
+    """V*(start) of the warehouse with `robots` robots (factored value iteration)."""
+    from topo_nav_env import factored, warehouse_v0
+
+    env = warehouse_v0.parallel_env(num_robots=robots)
+    return float(factored.optimal_values(env)[env.unwrapped.dynamics.start_state])
+
+
+def plot_curves(path: Path) -> None:
+    """docs/warehouse_four_robots.png: every seed's evaluation curve from the JSON of
+    `warehouse_four_robots.py` (success, and discounted return against V*)."""
+    data = json.loads(path.read_text())
+    v_star = optimal_value(data["args"]["robots"])
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    for run in data["runs"]:
+        steps, success, ret = (np.array(column) for column in zip(*run["curve"], strict=True))
+        left.plot(steps, success, lw=1, alpha=0.8, label=f"seed {run['seed']}")
+        right.plot(steps, ret / v_star, lw=1, alpha=0.8)
+    left.axhline(0.95, color="0.5", ls=":", lw=1)
+    right.axhline(0.98, color="0.5", ls=":", lw=1)
+    left.set(xlabel="steps", ylabel="success (100 greedy episodes)", ylim=(-0.02, 1.02))
+    right.set(xlabel="steps", ylabel="discounted return / V*", ylim=(-0.5, 1.1))
+    left.legend(fontsize=7, ncol=2)
+    fig.suptitle(
+        f"CQL, {data['args']['robots']} robots on warehouse_v0 (compiled, defaults, "
+        f"{len(data['runs'])} seeds; V* = {v_star:.4f}; dotted: the 95% target, 98% of V*)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(OUT / "warehouse_four_robots.png", dpi=150)
+
+
 def four_robot_runs(path: Path) -> list[dict]:
     """The runs of `warehouse_four_robots.py` (its JSON) as summaries: coordinated at the first
     evaluation (of its 100 episodes) with success >= 99% and return >= 98% of V*, V* from
     factored value iteration (about 2 minutes for 4 robots)."""
-    from topo_nav_env import factored, warehouse_v0
-
     data = json.loads(path.read_text())
     args = data["args"]
-    env = warehouse_v0.parallel_env(num_robots=args["robots"])
-    v_star = float(factored.optimal_values(env)[env.unwrapped.dynamics.start_state])
+    v_star = optimal_value(args["robots"])
     commit = path.with_suffix(".commit")
     runs = []
     for run in data["runs"]:
@@ -139,6 +171,8 @@ def row(n: int, algo: str, runs: list[dict]) -> str:
 def main(argv: list[str]) -> None:
     folders = [Path(a) for a in argv] or [Path("runs/warehouse-scaling")]
     groups = load([f for f in folders if f.is_dir() or f.suffix == ".json"])
+    for path in [f for f in folders if f.suffix == ".json"]:
+        plot_curves(path)
     sizes = sorted({n for n, _ in groups})
     intervals = {n: runs[0]["settings"]["eval_interval"] for (n, _), runs in sorted(groups.items())}
     fig, ax = plt.subplots(figsize=(7.5, 5))

@@ -32,7 +32,7 @@ import numpy as np
 
 from topo_nav_env.model import check_budget, decode_index, encode_index
 from topo_nav_env.motion import MotionModel
-from topo_nav_env.solve import _converged, _fixed_point, check_deterministic_policy
+from topo_nav_env.solve import check_deterministic_policy, converged, fixed_point
 
 try:
     from numba import njit
@@ -529,7 +529,7 @@ def factored_value_iteration(
         new_values = backup(values)
         delta = float(np.abs(new_values - values).max())
         values = new_values
-        if _converged(delta, game.gamma, tol):
+        if converged(delta, game.gamma, tol):
             return values
     raise RuntimeError(f"value iteration did not converge to tol={tol} in {max_iter} iterations")
 
@@ -632,7 +632,7 @@ def factored_evaluate_policy(
         new_values[terminal] = 0.0
         return new_values
 
-    values = _fixed_point(backup, len(states), game.gamma, tol, max_iter)
+    values = fixed_point(backup, len(states), game.gamma, tol, max_iter)
     if not subset:
         return values
     out = np.full(game.num_states, np.nan)

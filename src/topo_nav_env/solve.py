@@ -16,7 +16,9 @@ from topo_nav_env.model import TabularModel
 _OPTIMAL_Q: weakref.WeakKeyDictionary[TabularModel, np.ndarray] = weakref.WeakKeyDictionary()
 
 
-def _converged(delta: float, gamma: float, tol: float) -> bool:
+def converged(delta: float, gamma: float, tol: float) -> bool:
+    """Whether the sup-norm error bound of an iteration whose values moved by `delta` is below
+    `tol` (the module docstring's rule; `topo_nav_env.factored` uses it too)."""
     return delta * (gamma / (1.0 - gamma) if gamma < 1 else 1.0) < tol
 
 
@@ -30,7 +32,7 @@ def value_iteration(model: TabularModel, tol: float = 1e-9, max_iter: int = 100_
         new_values = q.max(axis=1)
         delta = float(np.abs(new_values - values).max())
         values = new_values
-        if _converged(delta, model.gamma, tol):
+        if converged(delta, model.gamma, tol):
             return rewards + model.gamma * model.expected_next(values) * ~model.terminal[:, None]
     raise RuntimeError(f"value iteration did not converge to tol={tol} in {max_iter} iterations")
 
@@ -105,17 +107,17 @@ def evaluate_policy(
         new_values[model.terminal] = 0.0
         return new_values
 
-    return _fixed_point(backup, model.num_states, model.gamma, tol, max_iter)
+    return fixed_point(backup, model.num_states, model.gamma, tol, max_iter)
 
 
-def _fixed_point(backup, size: int, gamma: float, tol: float, max_iter: int) -> np.ndarray:
+def fixed_point(backup, size: int, gamma: float, tol: float, max_iter: int) -> np.ndarray:
     """Iterate the policy-evaluation `backup` from zeros until the error bound is below `tol`."""
     values = np.zeros(size)
     for _ in range(max_iter):
         new_values = backup(values)
         delta = float(np.abs(new_values - values).max())
         values = new_values
-        if _converged(delta, gamma, tol):
+        if converged(delta, gamma, tol):
             return values
     raise RuntimeError(f"policy evaluation did not converge to tol={tol} in {max_iter} iterations")
 
@@ -129,7 +131,7 @@ def _evaluate_on(model, policy, states, tol: float, max_iter: int) -> np.ndarray
         return rewards + model.gamma * (probs * values[successors]).sum(axis=1)
 
     out = np.full(model.num_states, np.nan)
-    out[states] = _fixed_point(backup, len(states), model.gamma, tol, max_iter)
+    out[states] = fixed_point(backup, len(states), model.gamma, tol, max_iter)
     return out
 
 

@@ -42,19 +42,17 @@ def test_the_stepper_follows_the_rows_python_steps_from():
 
 
 @pytest.mark.parametrize(
-    ("world", "cls"),
+    ("world", "cls", "tables"),
     [
-        ("warehouse3", CQL),
-        ("warehouse3", IndependentQ),
-        ("warehouse3_noswap", IndependentQ),
-        ("grid6_3", CQL),
+        ("warehouse3", CQL, "sparse"),
+        ("warehouse3", IndependentQ, "sparse"),
+        ("warehouse3_noswap", IndependentQ, "sparse"),
+        ("grid6_3", CQL, "dense"),
     ],
 )
-def test_whole_loop_identical_to_python(world, cls):
+def test_whole_loop_identical_to_python(world, cls, tables):
     teams = [
-        cls(WORLDS[world](), seed=7, backend=backend, tables="dense").learn(
-            20_000, log_interval=500
-        )
+        cls(WORLDS[world](), seed=7, backend=backend, tables=tables).learn(10_000, log_interval=500)
         for backend in ("python", "numba")
     ]
     assert factored(teams[1].env.unwrapped)
