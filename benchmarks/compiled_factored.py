@@ -54,14 +54,7 @@ def compile_seconds(name: str, src: Path) -> float:
         "print(json.dumps(times[0] - times[1]))\n"
     )
     with tempfile.TemporaryDirectory() as cache:
-        out = subprocess.run(
-            [sys.executable, "-c", probe],
-            env=child_env(src, cache),
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-    return json.loads(out.stdout.strip().splitlines()[-1])
+        return run_json(probe, src, cache)
 
 
 def cpu_rate(team, steps: int, repeats: int) -> list[float]:
@@ -126,6 +119,11 @@ def run_child(src: Path, kind: str, steps: int, repeats: int, cache: str) -> dic
         "import compiled_factored as b\n"
         f"print(json.dumps(b.{kind}_rates({steps}, {repeats})))\n"
     )
+    return run_json(code, src, cache)
+
+
+def run_json(code: str, src: Path, cache: str):
+    """What the Python `code` prints last, as JSON, run on `src` with numba's cache in `cache`."""
     out = subprocess.run(
         [sys.executable, "-c", code],
         env=child_env(src, cache),
