@@ -12,8 +12,8 @@ in chunks, `evaluate_compiled` and `save` read them as they are, and reading ``t
 loads them into the Python tables, so that `predict`, the Python backend and user loops continue
 from exactly where the kernel stopped. The arrays are laid out for the kernel (one record per
 state, see `state_records`; the dense model's outcome records, `env_tables`, or the robots'
-motion rows, `motion_tables`); sparse tables number their states in a hash table (`loop.Keys`)
-and grow by doubling; CQL's and JointActionQ's robots, whose joint-action rows get the same
+motion rows, `motion_tables`); sparse tables number their states in a hash table (`loop.Keys`),
+with rows for every state ``max_states`` allows within the budget (lent page by page); CQL's and JointActionQ's robots, whose joint-action rows get the same
 updates, share one table while their tables are equal (`_shared`). The cyclic garbage collector
 is paused while tables are converted (`_gc_paused`: the tens of thousands of small lists made
 no garbage, but collecting them cost more than the conversion itself).
@@ -1095,8 +1095,9 @@ def _env_write_back(world, env: loop.Env, agents) -> None:
 def _reserve_rows(team, compiled: CompiledTables, algo: int, remaining: int) -> CompiledTables:
     """`compiled`, its sparse tables grown (doubled, within ``max_states`` and the team's table
     budget) when a kernel call could run out of rows: it numbers at most 3 states before it
-    checks (the current one, a step's next state and a reset's); the error `TabularTeam` raises
-    when neither allows the rows."""
+    checks (the current one, a step's next state and a reset's). The rows are sized for
+    ``max_states`` up front, so this grows them only after the budget (``max_table_bytes``) was
+    raised; otherwise it raises the error `TabularTeam` raises when neither allows the rows."""
     keys = compiled.arrays.keys
     count, capacity = int(keys.held[0]), len(keys.states)
     if not keys.on or count + 3 <= capacity:
