@@ -301,38 +301,39 @@ class TabularTeam:
                 learner.ensure_states(key + 1)
         return keys
 
-    def _table_bytes(self, rows: list[int]) -> int:
-        """Bytes of the learners' tables with ``rows[k]`` states for learner k and full replay
-        buffers."""
-        per_state = [learner.state_bytes() for learner in self._learners]
-        buffers = sum(learner.buffer_bytes() for learner in self._learners)
-        return sum(n * size for n, size in zip(rows, per_state, strict=True)) + buffers
+    def _table_bytes(self, rows: list[int], per_state: list[int] | None = None) -> int:
+        """Bytes of the learners' tables with ``rows[k]`` states of ``per_state[k]`` bytes
+        (default: learner k's `state_bytes`) and full replay buffers."""
+        if per_state is None:
+            per_state = [learner.state_bytes() for learner in self._learners]
+        total = sum(n * size for n, size in zip(rows, per_state, strict=True))
+        return total + self._buffer_bytes()
+
+    def _buffer_bytes(self) -> int:
+        return sum(learner.buffer_bytes() for learner in self._learners)
 
     def table_rows_within_budget(self, rows: int, minimum: int, state_bytes: int) -> int:
         """The most rows up to `rows` that the tables may hold within ``max_table_bytes``, at
         `state_bytes` a state (the compiled backend's records) and full replay buffers; at
         least `minimum`, else the error of `_check_table_bytes`."""
-        buffers = sum(learner.buffer_bytes() for learner in self._learners)
-        fitting = (self.max_table_bytes - buffers) // max(state_bytes, 1)
+        fitting = (self.max_table_bytes - self._buffer_bytes()) // max(state_bytes, 1)
         if fitting < minimum:
             self._check_table_bytes([minimum], [state_bytes], "for the robots' records")
         return int(max(minimum, min(rows, fitting)))
 
     def _check_table_bytes(
-        self, rows: list[int], per_state: list[int] | None = None, whose: str = "for robot"
+        self, rows: list[int], per_state: list[int] | None = None, whose: str | None = None
     ) -> None:
-        """ValueError with the estimate when the learners' tables would take more than
-        ``max_table_bytes``: ``rows[k]`` states of ``per_state[k]`` bytes (default: each
-        learner's `state_bytes`) and full replay buffers."""
-        if per_state is None:
-            per_state = [learner.state_bytes() for learner in self._learners]
-        buffers = sum(learner.buffer_bytes() for learner in self._learners)
-        total = sum(n * size for n, size in zip(rows, per_state, strict=True)) + buffers
+        """ValueError with the estimate when the learners' tables (`_table_bytes`) would take
+        more than ``max_table_bytes``; `whose` names the rows in it (default: each robot's)."""
+        total = self._table_bytes(rows, per_state)
         if total <= self.max_table_bytes:
             return
-        label = (lambda k: f"{whose} {k}") if whose == "for robot" else (lambda k: whose)
+        if per_state is None:
+            per_state = [learner.state_bytes() for learner in self._learners]
+        buffers = self._buffer_bytes()
         parts = [
-            f"{n:,} states x {size:,} bytes {label(k)}"
+            f"{n:,} states x {size:,} bytes {whose or f'for robot {k}'}"
             for k, (n, size) in enumerate(zip(rows, per_state, strict=True))
         ]
         if buffers:
