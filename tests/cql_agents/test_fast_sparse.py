@@ -4,7 +4,9 @@ results as the Python loop, draw for draw, through growth, chunks, evaluation, s
 
 from __future__ import annotations
 
+import gc
 import json
+import weakref
 
 import numpy as np
 import pytest
@@ -219,3 +221,16 @@ def test_loading_for_the_compiled_backend_keeps_the_file_in_the_kernels_arrays(t
     on_numba.learn(3_000, log_interval=1_000)
     on_python.learn(3_000, log_interval=1_000)
     assert_same(keyed(on_python), keyed(on_numba))
+
+
+def test_a_dropped_team_frees_its_kernel_tables_at_once():
+    # with 4 robots they are gigabytes: a sweep worker's next run must not wait for a full
+    # garbage collection to get them back
+    team = CQL(warehouse(), seed=0, backend="numba", tables="sparse").learn(2_000)
+    kept = weakref.ref(team.compiled)
+    gc.disable()
+    try:
+        del team
+        assert kept() is None
+    finally:
+        gc.enable()

@@ -523,7 +523,9 @@ class CompiledTables:
         them: a loaded file's) or the Python learners' tables are converted."""
         robots = _robots(team)
         previous = team.compiled
-        self.team, self.robots, self.algo = team, robots, algo
+        # (a weak reference: the team holds these tables, and a cycle would keep gigabytes
+        # alive after the team is dropped, until the garbage collector's next full pass)
+        self._team, self.robots, self.algo = weakref.ref(team), robots, algo
         num_robots, num_joint = len(robots), robots[0].num_joint
         width = np.array([learner.width for learner in robots], dtype=np.int64)
         if previous is None:
@@ -632,6 +634,13 @@ class CompiledTables:
         else:
             k = robots[0].k if algo == loop.CQL else 1
             self.streams = stream_arrays([learner.stream for learner in robots], k)
+
+    @property
+    def team(self):
+        """The team whose tables these are."""
+        team = self._team()
+        assert team is not None  # (the team holds its tables)
+        return team
 
     @property
     def rows(self) -> int:
