@@ -279,7 +279,7 @@ def joint_counts(
     and the estimated memory of its exact model, read from a fresh copy without building it."""
     base = make_env_fn(name, env_options, robots=robots)().unwrapped
     counts = base.joint_counts()
-    return counts, counts.model_bytes(base.swap_collision)
+    return counts, counts.model_bytes(base.rules.swap_collision)
 
 
 def base_model(env: Any):

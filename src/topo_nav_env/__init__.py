@@ -8,7 +8,8 @@ older versions have none, and the world modules below are the way in)::
     pettingzoo.make("parallel", "topo_nav/warehouse-v0", num_robots=3)
 
 Each world module (`grid_v0`, `maze_v0`, `topo_v0`, `warehouse_v0`) has `env()` (AEC),
-`parallel_env()` and `raw_env`; `env.unwrapped.model` is the exact team Markov game (`topo_nav_env.model`), solved by
+`parallel_env()` and `raw_env`; `env.unwrapped.rules` is the reward rule every stepper reads
+(`topo_nav_env.rules`), `env.unwrapped.model` the exact team Markov game (`topo_nav_env.model`), solved by
 `topo_nav_env.solve` and stepped in batches by `topo_nav_env.vector.VectorTeamEnv`.
 `topo_nav_env.planners` has the reference policies under sensor noise (Q*-MLS, QMDP on the
 belief) and their Monte-Carlo evaluation on common random numbers.
@@ -29,6 +30,7 @@ from topo_nav_env.core import TeamNavEnv, World
 from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.model import TabularModel, build_team_model
 from topo_nav_env.planners import QMDP, MonteCarloEvaluation, QStarMLS, evaluate_monte_carlo
+from topo_nav_env.rules import TeamRules
 
 WORLDS = {
     "grid-v0": grid_v0,
@@ -47,6 +49,7 @@ __all__ = [
     "QStarMLS",
     "TabularModel",
     "TeamNavEnv",
+    "TeamRules",
     "TopologicalMap",
     "World",
     "build_team_model",

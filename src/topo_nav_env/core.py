@@ -13,8 +13,8 @@ probability exceeds ``u``, over the joint row's outcomes in product order (robot
 most significant) with probability-0 outcomes dropped. From the per-robot rows it is found
 hierarchically: robot 0's outcome from ``u``, then ``u`` rescaled within that outcome's interval
 for robot 1, and so on. Rounding can make the two disagree only where ``u`` lies within
-`_Dynamics.margin` (1e-10 for the built-in motions) of the chosen interval's ends; there the
-joint row, computed with the model's own arithmetic (`_Dynamics.joint_outcomes`), decides. So
+`TeamDynamics.margin` (1e-10 for the built-in motions) of the chosen interval's ends; there the
+joint row, computed with the model's own arithmetic (`TeamDynamics.joint_outcomes`), decides. So
 every stepper gives the same trajectory for one seed. Games of at most `MEMO_ROWS` joint rows
 keep each joint row, once computed, as a flat tuple (the same rule; faster for two robots).
 
@@ -51,13 +51,13 @@ from topo_nav_env.model import (
     build_team_model,
     check_budget,
     check_budget_bytes,
-    check_finite,
     check_gamma,
     encode_index,
     joint_counts,
 )
 from topo_nav_env.motion import MotionModel
 from topo_nav_env.render import ansi_frame, rgb_frame
+from topo_nav_env.rules import TeamRules
 
 OBS_TYPES = ("pose", "one_hot", "coords")
 _INT_TYPES = frozenset(
@@ -118,19 +118,15 @@ def validate_world(world: World) -> None:
 
 
 def _cached_model(
-    world: World,
-    rewards: tuple[float, float],
-    swap: bool,
-    gamma: float,
-    budget_bytes: int | None,
+    world: World, rules: TeamRules, gamma: float, budget_bytes: int | None
 ) -> TabularModel:
-    key = (world.key, rewards, swap, gamma)
+    key = (world.key, rules, gamma)
     model = _MODEL_CACHE.get(key)
     if model is None:
         motions = [world.motion] * len(world.start_poses)
         counts = joint_counts(motions)
         check_budget(
-            counts.model_bytes(swap),
+            counts.model_bytes(rules.swap_collision),
             budget_bytes,
             counts.describe(),
             " (stepping the env does not need it: it is built when env.model is read)",
@@ -139,9 +135,10 @@ def _cached_model(
             motions,
             world.start_poses,
             world.goal_nodes,
-            goal_reward=rewards[0],
-            collision_reward=rewards[1],
-            swap_collision=swap,
+            goal_reward=rules.goal_reward,
+            collision_reward=rules.collision_reward,
+            swap_collision=rules.swap_collision,
+            step_reward=rules.step_reward,
             gamma=gamma,
             budget_bytes=budget_bytes,
         )
@@ -207,9 +204,13 @@ class _Observer:
         return obs
 
 
-class _Dynamics:
+class TeamDynamics:
     """How the robots of one world move, collide, score and observe: what `TeamNavEnv.step`
-    reads, built once per (world, rewards, collision rule, obs_type) and shared by its envs.
+    reads, built once per (world, rules, obs_type) and shared by its envs. Steppers that repeat
+    `step` without the joint model (the compiled learners) read it too: ``positive`` (per pose
+    and action, the probabilities and next poses of the outcomes of positive probability, in the
+    motion table's order), ``robot_rows``, ``pose_node``, ``strides``, ``pose_counts``,
+    ``goals``, ``rules`` (`TeamRules`), ``start_state`` and ``margin``; read-only.
 
     ``robot_rows[pose][action]`` (a dict per pose: the lookup validates the action) is the
     robots' row: the cumulative probabilities of its outcomes of positive probability (the last
@@ -222,9 +223,7 @@ class _Dynamics:
     equal floats and equal outcomes are one shared object each.
     """
 
-    def __init__(
-        self, world: World, rewards: tuple[float, float], swap: bool, observer: _Observer
-    ) -> None:
+    def __init__(self, world: World, rules: TeamRules, observer: _Observer) -> None:
         n, motion = len(world.start_poses), world.motion
         self.num_poses, self.num_actions = motion.num_poses, motion.num_actions
         self.pose_counts = (motion.num_poses,) * n
@@ -235,7 +234,7 @@ class _Dynamics:
         # per pose and action: the probabilities and next poses of the outcomes of positive
         # probability, in the table's order; and per robot the same with each next pose's share
         # of the joint state index
-        self._positive = [
+        self.positive = [
             [
                 ([p for p in probs if p > 0], [t for t, p in zip(nxt, probs, strict=True) if p > 0])
                 for probs, nxt in zip(pose_probs, pose_next, strict=True)
@@ -245,18 +244,14 @@ class _Dynamics:
             )
         ]
         self._shares = [
-            [[(probs, [t * stride for t in nxt]) for probs, nxt in rows] for rows in self._positive]
+            [[(probs, [t * stride for t in nxt]) for probs, nxt in rows] for rows in self.positive]
             for stride in self.strides
         ]
         self.goals = list(world.goal_nodes)
         self.start_state = encode_index(world.start_poses, self.pose_counts)
-        self.pairs = list(combinations(range(n), 2)) if swap else None
-        goal_reward, collision_reward = rewards
-        # the model's arithmetic: goal reward (or 0.0) plus collision reward (or 0.0)
-        self.code_rewards = [
-            (goal_reward if code & 2 else 0.0) + (collision_reward if code & 1 else 0.0)
-            for code in range(4)
-        ]
+        self.rules = rules
+        self.pairs = list(combinations(range(n), 2)) if rules.swap_collision else None
+        self.code_rewards = list(rules.code_rewards)
         self.observer = observer
         # where rounding may separate the hierarchical pick from the joint row's: the robots'
         # rows sum to 1 only within their error, and the joint running sum rounds per addition
@@ -276,7 +271,7 @@ class _Dynamics:
     @cached_property
     def robot_rows(self) -> list[dict[int, tuple[tuple[float, ...], tuple]]]:
         rows = []
-        for per_action in self._positive:
+        for per_action in self.positive:
             row = {}
             for action, (probs, targets) in enumerate(per_action):
                 cdf = list(accumulate(probs))
@@ -401,7 +396,7 @@ class _Dynamics:
         return row
 
 
-_DYNAMICS: weakref.WeakValueDictionary[tuple, _Dynamics] = weakref.WeakValueDictionary()
+_DYNAMICS: weakref.WeakValueDictionary[tuple, TeamDynamics] = weakref.WeakValueDictionary()
 
 
 def check_positive_int(name: str, value: Any) -> int:
@@ -420,6 +415,7 @@ class TeamNavEnv(ParallelEnv):
     - ``goal_reward`` (20) on the step every robot reaches its goal (all terminate);
     - ``collision_reward`` (-10) on a step two robots end on one node (the episode goes on);
     - ``swap_collision`` (False): also count two robots crossing one edge in opposite directions;
+    - ``step_reward`` (0) added on every step (a negative one is a cost of time);
     - ``gamma`` (0.95): the model's discount (for planning and learners);
     - ``render_mode``: None, "human" (prints text), "ansi" or "rgb_array";
     - ``obs_type`` ("pose"): what each robot observes, and `state()` returns, of the joint pose:
@@ -433,6 +429,8 @@ class TeamNavEnv(ParallelEnv):
       sizes without building it). Stepping never needs the model.
 
     The rewards must be finite and gamma in (0, 1]: anything else is a ValueError naming it.
+    Together they are the world's reward rule, ``env.rules`` (`topo_nav_env.rules.TeamRules`,
+    what every stepper reads); a world with another rule of that form overrides `_team_rules`.
     """
 
     metadata: dict[str, Any] = {
@@ -449,6 +447,7 @@ class TeamNavEnv(ParallelEnv):
         goal_reward: float = 20.0,
         collision_reward: float = -10.0,
         swap_collision: bool = False,
+        step_reward: float = 0.0,
         gamma: float = 0.95,
         render_mode: str | None = None,
         obs_type: str = "pose",
@@ -459,16 +458,10 @@ class TeamNavEnv(ParallelEnv):
                 f"render_mode must be one of {self.metadata['render_modes']} or None, "
                 f"got {render_mode!r}"
             )
-        if not isinstance(swap_collision, bool | np.bool_):
-            raise ValueError(f"swap_collision must be True or False, got {swap_collision!r}")
         if obs_type not in OBS_TYPES:
             raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
         self.max_cycles = check_positive_int("max_cycles", max_cycles)
-        self._rewards = (
-            check_finite("goal_reward", goal_reward),
-            check_finite("collision_reward", collision_reward),
-        )
-        self.swap_collision, self.gamma = bool(swap_collision), check_gamma(gamma)
+        self.gamma = check_gamma(gamma)
         if model_budget_bytes is not None:
             check_budget_bytes(model_budget_bytes)
         self.model_budget_bytes = model_budget_bytes
@@ -476,6 +469,14 @@ class TeamNavEnv(ParallelEnv):
         self.obs_type = obs_type
         self.world = self._build_world()
         validate_world(self.world)
+        self.rules = self._team_rules(
+            goal_reward=goal_reward,
+            collision_reward=collision_reward,
+            swap_collision=swap_collision,
+            step_reward=step_reward,
+        )
+        if not isinstance(self.rules, TeamRules):
+            raise TypeError(f"_team_rules must return a TeamRules, got {type(self.rules).__name__}")
 
         n = len(self.world.start_poses)
         self.possible_agents = [f"robot_{k}" for k in range(n)]
@@ -507,12 +508,10 @@ class TeamNavEnv(ParallelEnv):
 
     def _attach_dynamics(self) -> None:
         """The stepping tables of this world: shared with its other envs, else built."""
-        key = (self.world.key, self._rewards, self.swap_collision, self.obs_type)
+        key = (self.world.key, self.rules, self.obs_type)
         dynamics = _DYNAMICS.get(key)
         if dynamics is None:
-            dynamics = _DYNAMICS[key] = _Dynamics(
-                self.world, self._rewards, self.swap_collision, self._observer
-            )
+            dynamics = _DYNAMICS[key] = TeamDynamics(self.world, self.rules, self._observer)
         self._dynamics = dynamics
         self._memo = dynamics.memo
         self._robot_rows = dynamics.robot_rows if dynamics.memo is None else None
@@ -521,9 +520,7 @@ class TeamNavEnv(ParallelEnv):
     def model(self) -> TabularModel:
         """The exact joint model, built on first read within ``model_budget_bytes`` (else
         `topo_nav_env.model.ModelTooLargeError`) and shared with identical worlds' envs."""
-        return _cached_model(
-            self.world, self._rewards, self.swap_collision, self.gamma, self.model_budget_bytes
-        )
+        return _cached_model(self.world, self.rules, self.gamma, self.model_budget_bytes)
 
     def model_within_budget(self) -> TabularModel | None:
         """`model` when it fits ``model_budget_bytes``, else None: for callers (learners'
@@ -534,7 +531,7 @@ class TeamNavEnv(ParallelEnv):
             return None
 
     @property
-    def dynamics(self) -> _Dynamics:
+    def dynamics(self) -> TeamDynamics:
         """What `step` reads (the robots' motion rows, goals, rewards, the margin; shared by
         this world's envs, read-only): for steppers that repeat `step` without the model."""
         return self._dynamics
@@ -549,6 +546,18 @@ class TeamNavEnv(ParallelEnv):
     def _build_world(self) -> World:
         """The hook each world implements: its map, motion, starts and goals."""
         raise NotImplementedError
+
+    def _team_rules(
+        self,
+        *,
+        goal_reward: float,
+        collision_reward: float,
+        swap_collision: bool,
+        step_reward: float,
+    ) -> TeamRules:
+        """The world's reward rule from the reward arguments; a world with its own rule overrides
+        this hook (called once, after `_build_world`)."""
+        return TeamRules(goal_reward, collision_reward, swap_collision, step_reward)
 
     def joint_counts(self) -> JointCounts:
         """The joint game's sizes (states, joint actions, outcomes, estimated model memory)."""

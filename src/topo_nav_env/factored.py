@@ -2,11 +2,11 @@
 
 A topo_nav world's robots move independently by one `MotionModel`; only the reward couples them.
 So ``Q(s, a) = E[U(s') | s, a] + C(s, a)`` where ``U(s') = gamma * V(s') + goal_reward *
-[s' at the goals] + collision_reward * [two robots share a node in s']`` depends on the next state
-alone and ``C(s, a)``, nonzero only with ``swap_collision``, is ``collision_reward`` times the
-probability that two robots trade nodes while no two end on one node. ``E[U(s') | s, a]`` is
-contracted one robot at a time (robots N-1 .. 1 per pose of robot 0, then robot 0 per block of
-states), ``C`` is enumerated once over the few rows where a trade can happen and kept sparse.
+[s' at the goals] + collision_reward * [two robots share a node in s'] + step_reward`` (the rule
+of `topo_nav_env.rules.TeamRules`) depends on the next state alone and ``C(s, a)``, nonzero
+only with ``swap_collision``, is ``collision_reward`` times the probability that two robots trade
+nodes while no two end on one node. ``E[U(s') | s, a]`` is contracted one robot at a time
+(robots N-1 .. 1 per pose of robot 0, then robot 0 per block of states), ``C`` is enumerated once over the few rows where a trade can happen and kept sparse.
 Terminal states are absorbing with value 0. Memory: the partial contraction ``W1`` (num_states x
 num_actions^(N-1) floats) and one block of Q rows (num_states / num_poses x num_joint_actions),
 see `factored_bytes`; for 4 robots on `warehouse_v0` about 1.5 GB against 400 GiB for the dense
@@ -32,6 +32,7 @@ import numpy as np
 
 from topo_nav_env.model import check_budget, decode_index, encode_index
 from topo_nav_env.motion import MotionModel
+from topo_nav_env.rules import TeamRules
 from topo_nav_env.solve import check_deterministic_policy, converged, fixed_point
 
 try:
@@ -56,9 +57,7 @@ class FactoredGame:
     num_robots: int
     goal_nodes: tuple[int, ...]
     start_poses: tuple[int, ...]
-    goal_reward: float
-    collision_reward: float
-    swap_collision: bool
+    rules: TeamRules
     gamma: float
 
     @classmethod
@@ -67,20 +66,18 @@ class FactoredGame:
         one world (the `_CACHED_GAMES` most recent are kept, keyed like the dense models)."""
         base = getattr(env, "unwrapped", env)
         world = getattr(base, "world", None)
-        if world is None or not hasattr(base, "_rewards"):
+        rules = getattr(base, "rules", None)
+        if world is None or not isinstance(rules, TeamRules):
             raise TypeError(f"expected a topo_nav world (TeamNavEnv), got {type(base).__name__}")
-        key = (world.key, base._rewards, base.swap_collision, base.gamma)
+        key = (world.key, rules, base.gamma)
         game = _GAMES.get(key)
         if game is None:
-            goal_reward, collision_reward = base._rewards
             game = _GAMES[key] = cls(
                 world.motion,
                 len(world.start_poses),
                 tuple(int(g) for g in world.goal_nodes),
                 tuple(int(p) for p in world.start_poses),
-                goal_reward,
-                collision_reward,
-                bool(base.swap_collision),
+                rules,
                 base.gamma,
             )
             while len(_GAMES) > _CACHED_GAMES:
@@ -141,14 +138,18 @@ class FactoredGame:
     @cached_property
     def next_state_reward(self) -> np.ndarray:
         """The reward of entering each joint state: the goal reward at the goals, the collision
-        reward where two robots share a node (the part of R that depends on s' alone)."""
+        reward where two robots share a node, the step reward (the part of R that depends on s'
+        alone)."""
         nodes = self._node_axes()
         pairs = combinations(range(self.num_robots), 2)
         shared = reduce(np.logical_or, [nodes[i] == nodes[j] for i, j in pairs])
         shared = np.broadcast_to(shared, (self.num_poses,) * self.num_robots).reshape(-1)
-        return np.where(self.terminal, self.goal_reward, 0.0) + np.where(
-            shared, self.collision_reward, 0.0
-        )
+        rules = self.rules
+        reward = np.where(self.terminal, rules.goal_reward, 0.0)
+        reward += np.where(shared, rules.collision_reward, 0.0)
+        if rules.step_reward:
+            reward += rules.step_reward
+        return reward
 
     # ------------------------------------------------------------------ joint rows one by one
     def _outcomes(self, poses: np.ndarray, actions: np.ndarray) -> Iterator[tuple]:
@@ -185,16 +186,11 @@ class FactoredGame:
         strides = self.strides
         state = poses @ strides
         terminal = self.terminal[state]
-        codes = np.array(
-            [
-                (self.goal_reward if c & 2 else 0.0) + (self.collision_reward if c & 1 else 0.0)
-                for c in range(4)
-            ]
-        )
+        codes = np.array(self.rules.code_rewards)
         stay = terminal.astype(float)  # a terminal row's one outcome, on the first combination
         for prob, there, nodes in self._outcomes(poses, actions):
             shared, swapped = self._collisions(here, nodes)
-            collision = shared | swapped if self.swap_collision else shared
+            collision = shared | swapped if self.rules.swap_collision else shared
             goal = (nodes == np.asarray(self.goal_nodes)).all(axis=1)
             reward = np.where(terminal, 0.0, codes[collision + 2 * goal])
             yield np.where(terminal, stay, prob), np.where(terminal, state, there @ strides), reward
@@ -219,7 +215,7 @@ class FactoredGame:
     def swap_correction(self) -> tuple[np.ndarray, np.ndarray]:
         """(flat rows ``state * num_joint_actions + joint action``, sorted; values) of C(s, a),
         the collision reward of two robots trading nodes while none share one."""
-        if not self.swap_collision:
+        if not self.rules.swap_collision:
             return np.zeros(0, dtype=np.int64), np.zeros(0)
         rows = np.sort(np.concatenate(list(self._swap_candidates())))
         rows = rows[np.concatenate([[True], rows[1:] != rows[:-1]])]  # (np.unique hashes: slow)
@@ -253,7 +249,7 @@ class FactoredGame:
             total = np.zeros(len(poses))
             for column in hits.T:  # summed in outcome order
                 total += column
-            values[start : start + len(poses)] = self.collision_reward * total
+            values[start : start + len(poses)] = self.rules.collision_reward * total
         keep = values != 0
         return rows[keep], values[keep]
 
@@ -299,7 +295,7 @@ def factored_bytes(game: FactoredGame) -> int:
     w1 = 8 * states * rest_actions
     block = 2 * 8 * (states // P) * A**n  # numpy: a block of Q rows and a scratch slab
     candidates = per_pair = 0
-    if game.swap_collision:  # rows where a pair may trade nodes (the pair table's count)
+    if game.rules.swap_collision:  # rows where a pair may trade nodes (the pair table's count)
         per_pair = int(game._may_swap().sum()) * (P * A) ** (n - 2)
         candidates = per_pair * math.comb(n, 2)
     kept = 16 * candidates  # the trade corrections (row, value): at most one per candidate

@@ -35,8 +35,8 @@ Truncation after `max_cycles` (200) steps.
 ## Arguments
 - `size` (3), `success_prob` (0.9), `num_robots` (2: from 2 to the smaller of `size` and 8);
 - obs_type: 'pose' (default), 'one_hot' or 'coords', see TeamNavEnv;
-- the common `max_cycles`, `goal_reward`, `collision_reward`, `swap_collision`, `gamma`,
-  `render_mode` of `topo_nav_env.core.TeamNavEnv`.
+- the common `max_cycles`, `goal_reward`, `collision_reward`, `swap_collision`, `step_reward`,
+  `gamma`, `render_mode` of `topo_nav_env.core.TeamNavEnv` (the rule: `topo_nav_env.rules`).
 """
 
 from __future__ import annotations

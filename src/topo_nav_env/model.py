@@ -352,12 +352,14 @@ def build_team_model(
     swap_collision: bool = False,
     gamma: float = 0.95,
     budget_bytes: int | None = None,
+    step_reward: float = 0.0,
 ) -> TabularModel:
     """The team game of robots moving independently by their `motions`.
 
     Reward on a transition: `goal_reward` when every robot ends at its goal node (the state is
     terminal), plus `collision_reward` when two robots end on one node or, with `swap_collision`,
-    cross along one edge in opposite directions. Raises `ModelTooLargeError` before allocating
+    cross along one edge in opposite directions, plus `step_reward` (the rule of
+    `topo_nav_env.rules.TeamRules`, added in that order). Raises `ModelTooLargeError` before allocating
     anything when ``joint_counts(motions).model_bytes(swap_collision)`` exceeds `budget_bytes`
     (None: `DEFAULT_BUDGET_FRACTION` of `available_memory()`).
     """
@@ -371,6 +373,7 @@ def build_team_model(
         )
     goal_reward = check_finite("goal_reward", goal_reward)
     collision_reward = check_finite("collision_reward", collision_reward)
+    step_reward = check_finite("step_reward", step_reward)
     gamma = check_gamma(gamma)
     counts = joint_counts(motions)
     check_budget(counts.model_bytes(swap_collision), budget_bytes, counts.describe())
@@ -408,6 +411,8 @@ def build_team_model(
             )
     rewards = np.where(at_goal[next_states], goal_reward, 0.0)
     rewards += np.where(collisions, collision_reward, 0.0)
+    if step_reward:
+        rewards += step_reward
 
     # terminal states are absorbing with reward 0
     next_states[at_goal] = np.flatnonzero(at_goal)[:, None, None]

@@ -53,7 +53,8 @@ two robots in a single-width aisle must not pass through each other. Truncation 
 - `success_prob` (0.9);
 - obs_type: 'pose' (default), 'one_hot' or 'coords', see TeamNavEnv;
 - `swap_collision` (True, see Rewards) and the common `max_cycles`, `goal_reward`,
-  `collision_reward`, `gamma`, `render_mode` of `topo_nav_env.core.TeamNavEnv`.
+  `collision_reward`, `step_reward`, `gamma`, `render_mode` of `topo_nav_env.core.TeamNavEnv`
+  (the rule: `topo_nav_env.rules`).
 """
 
 from __future__ import annotations

@@ -24,6 +24,8 @@ WORLDS = {
         num_robots=3, swap_collision=False, **kw
     ),
     "grid6_3": lambda **kw: grid_v0.parallel_env(size=6, num_robots=3, **kw),
+    # a step cost (`TeamRules.step_reward`): the kernel reads the rule's code rewards
+    "warehouse3_cost": lambda **kw: warehouse_v0.parallel_env(num_robots=3, step_reward=-0.5, **kw),
     "warehouse4": lambda **kw: warehouse_v0.parallel_env(num_robots=4, **kw),
     "warehouse8": lambda **kw: warehouse_v0.parallel_env(num_robots=8, **kw),  # 38**8 states
 }
@@ -47,6 +49,7 @@ def test_the_stepper_follows_the_rows_python_steps_from():
         ("warehouse3", CQL, "sparse"),
         ("warehouse3", IndependentQ, "sparse"),
         ("warehouse3_noswap", IndependentQ, "sparse"),
+        ("warehouse3_cost", IndependentQ, "sparse"),
         ("grid6_3", CQL, "dense"),
     ],
 )

@@ -21,6 +21,9 @@ from topo_nav_env.vector import VectorTeamEnv
 WORLDS = {
     "grid3": lambda **kw: grid_v0.parallel_env(size=3, max_cycles=30, **kw),
     "grid2-swap": lambda **kw: grid_v0.parallel_env(size=2, swap_collision=True, **kw),
+    "grid2-swap-step-cost": lambda **kw: grid_v0.parallel_env(
+        size=2, swap_collision=True, step_reward=-0.5, **kw
+    ),
     "maze": lambda **kw: maze_v0.parallel_env(max_cycles=60, **kw),
     "topo-ring": lambda **kw: topo_v0.parallel_env(max_cycles=40, **kw),
     "topo-3-robots": lambda **kw: topo_v0.parallel_env(

@@ -27,6 +27,9 @@ TOPO_MAP = "A..\n.#.\n.Bc\nC.b\n#a#"
 WORLDS = {
     "grid3": lambda **kw: grid_v0.parallel_env(size=3, **kw),
     "grid3-swap": lambda **kw: grid_v0.parallel_env(size=3, swap_collision=True, **kw),
+    "grid3-swap-step-cost": lambda **kw: grid_v0.parallel_env(
+        size=3, swap_collision=True, step_reward=-1.0, **kw
+    ),
     "grid3-3-robots": lambda **kw: grid_v0.parallel_env(size=3, num_robots=3, **kw),
     "warehouse-2": lambda **kw: warehouse_v0.parallel_env(num_robots=2, **kw),
     "warehouse-2-no-swap": lambda **kw: warehouse_v0.parallel_env(

@@ -525,9 +525,9 @@ def _motion_step(s, joint, motion, rng, buf, ints, block):
 
 @njit(cache=True, _nrt=False)
 def _exact_poses(u, motion):
-    """`_Dynamics.exact_poses`: the outcome that the joint row of the poses and actions in
+    """`TeamDynamics.exact_poses`: the outcome that the joint row of the poses and actions in
     ``motion.work`` picks for `u`; its next poses and nodes written there, its joint state
-    returned. The row is `_Dynamics.joint_outcomes`'s, streamed: each outcome's probability the
+    returned. The row is `TeamDynamics.joint_outcomes`'s, streamed: each outcome's probability the
     product robot by robot (robot 0 first), outcomes in product order (robot n-1's fastest),
     those of probability 0 left out, the running sum added outcome by outcome; the first
     outcome whose sum exceeds `u` or reaches `CDF_SNAP` (where the row is 1), else the last."""

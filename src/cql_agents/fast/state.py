@@ -134,12 +134,15 @@ def env_tables(model) -> loop.EnvTables:
 
 
 def motion_tables(world) -> loop.Motion:
-    """A world's motion as the kernel's factored stepper reads it, from `TeamNavEnv.dynamics`:
-    every robot's rows (``robot_rows``: the cdf, the intervals ``low, width``, next poses and
-    nodes of the outcomes of positive probability, the very floats `step` uses), their
-    probabilities (the motion table's, the factors of `joint_outcomes`), the reward rule (goals,
-    swaps, ``code_rewards``) and the margin; fresh scratch. Every robot has the world's motion."""
-    dynamics, probs = world.dynamics, world.world.motion.prob.tolist()
+    """A world's motion as the kernel's factored stepper reads it, from `TeamNavEnv.dynamics`
+    alone (`topo_nav_env.core.TeamDynamics`): every robot's rows (``robot_rows``: the cdf, the
+    intervals ``low, width``, next poses and nodes of the outcomes of positive probability, the
+    very floats `step` uses), their probabilities (``positive``, the factors of
+    `joint_outcomes`), the goals, the reward rule (`topo_nav_env.rules.TeamRules`: trades
+    counted or not, ``code_rewards``) and the margin; fresh scratch. Every robot has the world's
+    motion."""
+    dynamics = world.dynamics
+    probs, rules = dynamics.positive, dynamics.rules
     rows, n = dynamics.robot_rows, len(dynamics.strides)
     num_poses, num_actions = len(rows), len(rows[0])
     depth = max(len(cdf) for row in rows for cdf, _ in row.values())
@@ -153,15 +156,15 @@ def motion_tables(world) -> loop.Motion:
             motion.width[at] = [size for *_, size in outcomes[:width]]
             motion.next_pose[at] = [target for target, *_ in outcomes[:width]]
             motion.next_node[at] = [node for _, node, *_ in outcomes[:width]]
-            motion.prob[at] = [p for p in probs[pose][action] if p > 0]  # in the table's order
+            motion.prob[at] = probs[pose][action][0]  # in the table's order
             motion.num_outcomes[:, pose, action] = width
     motion.pose_node[:] = dynamics.pose_node
     motion.pose_counts[:] = dynamics.pose_counts
     motion.strides[:] = dynamics.strides
     motion.goals[:] = dynamics.goals
-    motion.code_rewards[:] = dynamics.code_rewards
+    motion.code_rewards[:] = rules.code_rewards
     return motion._replace(
-        swap=dynamics.pairs is not None,
+        swap=rules.swap_collision,
         margin=float(dynamics.margin),
         snap=float(CDF_SNAP),
         start=int(dynamics.start_state),
