@@ -11,8 +11,19 @@ Logged every `log_interval` steps of `learn` (one plain dict per row, see `Logge
 | `cumulative_reward` | sum of the team reward (first agent's reward) over all steps |
 | `collisions` | steps in the interval whose info reported ``"collision": True`` |
 | `coordination_probability` | fraction of the interval's decisions (all robots) not taken by exploration: for CQL, the share played by BAP (the paper's curve) |
-| `optimal_action_rate` | fraction of the interval's steps whose joint action is in ``argmax_a Q*(s, a)`` (envs with an exact model only) |
+| `optimal_action_rate` | fraction of the interval's steps whose joint action is in ``argmax_a Q*(s, a)`` at the world's true state; NaN when unavailable (see below) |
 | `wall_time`, `steps_per_second` | time since `learn` started, and throughput over the interval |
+
+The ground truth of `optimal_action_rate` is decided by the team's ``optimal_metric``
+(`TabularTeam.optimal_mask`), once, at the first `learn`:
+
+| ``optimal_metric`` | dense model within ``model_budget_bytes`` | over it, factored estimate within it | neither |
+|---|---|---|---|
+| None (default) | the dense model's Q* | NaN, a `UserWarning` once per team | the same |
+| True | the dense model's Q* | factored value iteration's Q* (`topo_nav_env.factored`) | `ModelTooLargeError` at `learn`, with both figures |
+| False | NaN (no value iteration) | NaN | NaN |
+
+Envs that are not topo_nav worlds and have no exact model log NaN (no warning); True refuses them.
 """
 
 from __future__ import annotations

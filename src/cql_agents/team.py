@@ -19,6 +19,11 @@ Resources and input it guards (each a clear error, before any of it is used):
   naming the agent;
 - **rewards**: non-finite ones are refused naming the agent; rewards that differ between
   agents (a game that is not a team game) get a warning, once per team;
+- **ground truth** (``optimal_metric``): the optimal-action mask of the metric comes from the
+  dense model when it fits its budget, with ``optimal_metric=True`` else from factored value
+  iteration when that fits the same budget (``model_budget_bytes``), else a
+  `topo_nav_env.model.ModelTooLargeError` at `learn` with the estimate; a metric left
+  unavailable on a topo_nav world is warned of, once per team;
 - **model files** (`load`): the archive's declared sizes are checked before anything is read,
   every member's header before its data, then every value (dtypes, shapes against the env's
   spaces and the hyperparameters, index ranges, counts, finite values, the metadata's JSON
@@ -88,10 +93,11 @@ class TrainingState:
     """What `learn` carries from one call to the next, on either backend (the compiled one reads
     and writes it too): the env's last observations and infos, whether it needs a (seeded)
     reset, the episode and reward counters, the optimal-action mask of the metric (None until
-    the first `learn` on an env with an exact model) and the keys of an `act` awaiting its
-    `observe`. `agent_returns` holds each agent's return of the episode in progress once some
-    step did not give every agent the first agent's reward (None until then: each agent's is
-    `episode_return`); `warned_rewards` whether that was warned of."""
+    the first `learn` that computes it, `TabularTeam.optimal_mask`) and the keys of an `act`
+    awaiting its `observe`. `agent_returns` holds each agent's return of the episode in progress
+    once some step did not give every agent the first agent's reward (None until then: each
+    agent's is `episode_return`); `warned_rewards` whether that was warned of, `warned_optimal`
+    whether the metric's being unavailable was."""
 
     observations: dict = field(default_factory=dict)
     infos: dict = field(default_factory=dict)
@@ -103,6 +109,7 @@ class TrainingState:
     pending_keys: list[int | None] | None = None
     agent_returns: dict[str, float] | None = None
     warned_rewards: bool = False
+    warned_optimal: bool = False
 
 
 class TabularTeam:
@@ -139,6 +146,12 @@ class TabularTeam:
         max_table_bytes: refuse tables (estimated as arrays, replay buffers full) larger than
             this; default `default_table_budget()`. Not saved with the model.
         backend: "python", or "numba" for topo_nav worlds (needs the ``[fast]`` extra).
+        optimal_metric: where `learn` gets the optimal-action mask of the ``optimal_action_rate``
+            metric (`optimal_mask`): None (default) from the world's dense model when it fits
+            its budget, else the metric is NaN (warned of once); True also from factored value
+            iteration when the dense model does not fit, within the env's
+            ``model_budget_bytes`` (else `learn` raises `topo_nav_env.model.ModelTooLargeError`);
+            False never (NaN: no value iteration). Saved with the model.
 
     `predict` on an observation whose hashed key was never seen in training (so no table holds
     it) plays a uniformly drawn allowed action (`TabularLearner.unseen_action`); it never grows
@@ -174,8 +187,12 @@ class TabularTeam:
         tables: str = "auto",
         max_table_bytes: int | None = None,
         backend: str = "python",
+        optimal_metric: bool | None = None,
         **algorithm_options: Any,
     ) -> None:
+        if optimal_metric is not None and not isinstance(optimal_metric, bool | np.bool_):
+            raise ValueError(f"optimal_metric must be True, False or None, got {optimal_metric!r}")
+        self.optimal_metric = None if optimal_metric is None else bool(optimal_metric)
         state_key = self.default_state_key if state_key is None else state_key
         self.max_table_bytes = (
             default_table_budget()
@@ -244,8 +261,9 @@ class TabularTeam:
 
     @property
     def hyperparameters(self) -> dict[str, Any]:
-        """The seed and the config's fields (what `save` writes and `load` passes back)."""
-        return {"seed": self.seed, **asdict(self.config)}
+        """The seed, the config's fields and ``optimal_metric`` (what `save` writes and `load`
+        passes back)."""
+        return {"seed": self.seed, **asdict(self.config), "optimal_metric": self.optimal_metric}
 
     @property
     def learners(self) -> list[TabularLearner]:
@@ -578,8 +596,7 @@ class TabularTeam:
             from cql_agents.fast import learn_compiled
 
             return learn_compiled(self, total_timesteps, callback, log_interval, progress_bar)
-        if self.training.optimal is None and model is not None:
-            self.training.optimal = optimal_action_mask(model)
+        optimal = self.optimal_mask()
         env, adapter, training = self.env, self.adapter, self.training
         if training.needs_reset:
             training.observations, training.infos = env.reset(seed=self.env_seed)
@@ -590,7 +607,6 @@ class TabularTeam:
         observations, infos = training.observations, training.infos
         stats, start, tick = self._interval_stats(), time.perf_counter(), time.perf_counter()
         progress = ProgressLine(total_timesteps) if progress_bar else None
-        optimal = training.optimal
         learners, num_learners = self.learners, len(self.learners)
         decide, update, joint_index = self._decide, self._update, adapter.joint_index
         check_rewards = self._check_rewards
@@ -666,6 +682,57 @@ class TabularTeam:
         if progress:
             progress.close()
         return self
+
+    def optimal_mask(self) -> np.ndarray | None:
+        """The optimal-action mask of the ``optimal_action_rate`` metric, ``mask[s, a]`` over the
+        world's joint states (`cql_agents.metrics.optimal_action_mask`), or None when the
+        metric is unavailable; computed once (each backend's `learn` calls this first) and kept
+        in ``training.optimal``. ``optimal_metric`` decides (see the class docstring): the dense
+        model's when it fits its budget; with True else factored value iteration's, after its
+        estimate (`topo_nav_env.factored.factored_bytes` and the mask's bools) is checked
+        against the env's ``model_budget_bytes``; with None else a warning, once per team."""
+        training = self.training
+        if training.optimal is not None or self.optimal_metric is False:
+            return training.optimal
+        if self.adapter.model is not None:
+            training.optimal = optimal_action_mask(self.adapter.model)
+            return training.optimal
+        from topo_nav_env.factored import FactoredGame, factored_bytes
+        from topo_nav_env.model import ModelTooLargeError, check_budget
+
+        base = self.adapter.base
+        try:
+            game = FactoredGame.of(base)
+        except TypeError:
+            if self.optimal_metric:
+                raise ValueError(
+                    f"optimal_metric=True needs a topo_nav world or an env with an exact model "
+                    f"(a TabularModel as its model); {type(base).__name__} has neither"
+                ) from None
+            return None  # no ground truth to speak of (the metrics table says so)
+        needed = factored_bytes(game) + game.num_states * game.num_joint_actions
+        if self.optimal_metric:
+            what = f"{game.describe()}, with the optimal-action mask"
+            try:
+                check_budget(needed, base.model_budget_bytes, what, ", pass optimal_metric=None")
+            except ModelTooLargeError as error:
+                raise ModelTooLargeError(
+                    "optimal_metric=True, but neither the dense model nor factored value "
+                    f"iteration fits the budget: {error}"
+                ) from None
+            training.optimal = optimal_action_mask(base)
+        elif not training.warned_optimal:
+            training.warned_optimal = True
+            warnings.warn(
+                "optimal_action_rate is unavailable (NaN in the logged rows): the dense model "
+                "of this world is over its budget (model_budget_bytes); optimal_metric=True "
+                f"computes the optimal actions instead ({game.describe()}: about "
+                f"{_gib(needed)} with the mask), optimal_metric=False skips them without this "
+                "warning",
+                UserWarning,
+                stacklevel=3,
+            )
+        return training.optimal
 
     def _interval_stats(self) -> IntervalStats:
         """Zeroed counters of a logging interval (each agent's returns too once they differ)."""
@@ -748,7 +815,7 @@ class TabularTeam:
             if meta["class"] != cls.__name__:
                 raise ValueError(f"{path} holds a {meta['class']} model, not a {cls.__name__}")
             saved_hyper = meta["hyperparameters"]
-            allowed = {"seed", *(f.name for f in fields(cls.config_class))}
+            allowed = {"seed", "optimal_metric", *(f.name for f in fields(cls.config_class))}
             unknown = sorted(set(saved_hyper) - allowed)
             if unknown:
                 raise ValueError(

@@ -40,7 +40,7 @@ import numpy as np
 
 from cql_agents import learners as L
 from cql_agents.fast import loop
-from cql_agents.metrics import IntervalStats, optimal_action_mask
+from cql_agents.metrics import IntervalStats
 from cql_agents.progress import ProgressLine
 from cql_agents.replay import COLUMNS, DTYPES
 from cql_agents.schedules import Epsilon, PowerDecay, StepSize
@@ -938,9 +938,7 @@ def learn_compiled(
     world, wrapper = check_env(team)
     env = team.env  # the world, or the belief wrapper around it
     algo = _algorithm(team)
-    model = team.adapter.model  # ground truth for the metric; None over its memory budget
-    if team.training.optimal is None and model is not None:
-        team.training.optimal = optimal_action_mask(model)
+    optimal = team.optimal_mask()  # indexed by the true joint state, as the kernel's ``s``
     if team.training.needs_reset:
         team.training.observations, team.training.infos = env.reset(seed=team.env_seed)
         team.training.needs_reset = False
@@ -982,11 +980,11 @@ def learn_compiled(
         facc=facc,
         irows=irows,
         frows=frows,
+        # (bool, 2-D, C order, writeable, dense or factored: one compiled signature)
         optimal=np.ascontiguousarray(
-            team.training.optimal if team.training.optimal is not None else np.zeros((1, 1)),
-            dtype=np.bool_,
+            optimal if optimal is not None else np.zeros((1, 1)), dtype=np.bool_
         ),
-        has_optimal=team.training.optimal is not None,
+        has_optimal=optimal is not None,
         log_interval=log_interval,
         stop_at_log=callback is not None,
     )
