@@ -570,9 +570,15 @@ def factored_optimal_mask(
     num_joint_actions bools: 533 MB for 4 robots on the warehouse; pass a subset for less)."""
     game = FactoredGame.of(env)
     values = _check_values(game, values)
-    if states is None:
-        blocks = _q_blocks(game, values, _check_backend(backend))
-        return np.concatenate([q >= q.max(axis=1, keepdims=True) - tol for q in blocks])
+    if states is None:  # filled block by block (one mask in memory, not the blocks and it)
+        mask = np.empty((game.num_states, game.num_joint_actions), dtype=bool)
+        for rows, q in zip(
+            mask.reshape(game.num_poses, game.block, -1),
+            _q_blocks(game, values, _check_backend(backend)),
+            strict=True,
+        ):
+            np.greater_equal(q, q.max(axis=1, keepdims=True) - tol, out=rows)
+        return mask
     q = factored_q_rows(env, values, states)
     return q >= q.max(axis=1, keepdims=True) - tol
 
