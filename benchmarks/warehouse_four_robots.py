@@ -33,7 +33,13 @@ TARGET_SUCCESS, TARGET_SEEDS, TARGET_RATE, TARGET_BYTES = 0.95, 0.9, 300_000, 4 
 
 def train_seed(seed: int, robots: int, steps: int, eval_every: int, episodes: int) -> dict:
     """One seed's run (in its own process): the evaluation curve, rates and peak memory."""
-    team = CQL(warehouse_v0.parallel_env(num_robots=robots), seed=seed, backend="numba")
+    # (optimal_metric=False: its own compiled evaluations measure success, not the training metric)
+    team = CQL(
+        warehouse_v0.parallel_env(num_robots=robots),
+        seed=seed,
+        backend="numba",
+        optimal_metric=False,
+    )
     eval_env = warehouse_v0.parallel_env(num_robots=robots)
     curve, rates, first = [], [], None
     while team.num_timesteps < steps:
