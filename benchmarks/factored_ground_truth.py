@@ -18,7 +18,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from topo_nav_env import factored, solve, warehouse_v0
+from topo_nav_env import factored, model, solve, warehouse_v0
 
 
 def solve_team(robots: int) -> dict:
@@ -30,18 +30,20 @@ def solve_team(robots: int) -> dict:
     out = {
         "robots": robots,
         "states": base.joint_counts().num_states,
-        "dense_bytes": base.joint_counts().model_bytes(base.swap_collision),
-        "budget": base.model_budget_bytes,
+        "dense_bytes": base.joint_counts().model_bytes(base.rules.swap_collision),
+        # the env's budget, or the default one (`check_budget`'s) measured now
+        "budget": base.model_budget_bytes
+        or int(model.DEFAULT_BUDGET_FRACTION * model.available_memory()),
         "seconds": elapsed,
         "peak_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
         "v_start": float(values[base.dynamics.start_state]),
         "dense_seconds": None,
         "difference": None,
     }
-    model = base.model_within_budget()
-    if model is not None:
+    dense_model = base.model_within_budget()
+    if dense_model is not None:
         start = time.perf_counter()
-        dense = solve.value_iteration(model).max(axis=1)
+        dense = solve.value_iteration(dense_model).max(axis=1)
         out["dense_seconds"] = time.perf_counter() - start
         out["difference"] = float(np.abs(dense - values).max())
     return out

@@ -359,9 +359,9 @@ def build_team_model(
     Reward on a transition: `goal_reward` when every robot ends at its goal node (the state is
     terminal), plus `collision_reward` when two robots end on one node or, with `swap_collision`,
     cross along one edge in opposite directions, plus `step_reward` (the rule of
-    `topo_nav_env.rules.TeamRules`, added in that order). Raises `ModelTooLargeError` before allocating
-    anything when ``joint_counts(motions).model_bytes(swap_collision)`` exceeds `budget_bytes`
-    (None: `DEFAULT_BUDGET_FRACTION` of `available_memory()`).
+    `topo_nav_env.rules.TeamRules`, added in that order). Raises `ModelTooLargeError` before
+    allocating anything when ``joint_counts(motions).model_bytes(swap_collision)`` exceeds
+    `budget_bytes` (None: `DEFAULT_BUDGET_FRACTION` of `available_memory()`).
     """
     motions = tuple(motions)
     if len(motions) < 2:
