@@ -6,11 +6,11 @@ So ``Q(s, a) = E[U(s') | s, a] + C(s, a)`` where ``U(s') = gamma * V(s') + goal_
 of `topo_nav_env.rules.TeamRules`) depends on the next state alone and ``C(s, a)``, nonzero
 only with ``swap_collision``, is ``collision_reward`` times the probability that two robots trade
 nodes while no two end on one node. ``E[U(s') | s, a]`` is contracted one robot at a time
-(robots N-1 .. 1 per pose of robot 0, then robot 0 per block of states), ``C`` is enumerated once over the few rows where a trade can happen and kept sparse.
-Terminal states are absorbing with value 0. Memory: the partial contraction ``W1`` (num_states x
-num_actions^(N-1) floats) and one block of Q rows (num_states / num_poses x num_joint_actions),
-see `factored_bytes`; for 4 robots on `warehouse_v0` about 1.5 GB against 400 GiB for the dense
-model.
+(robots N-1 .. 1 per pose of robot 0, then robot 0 per block of states), ``C`` is enumerated
+once over the few rows where a trade can happen and kept sparse. Terminal states are absorbing
+with value 0. Memory: the partial contraction ``W1`` (num_states x num_actions^(N-1) floats) and
+one block of Q rows (num_states / num_poses x num_joint_actions), see `factored_bytes`; for 4
+robots on `warehouse_v0` about 1.5 GB against 400 GiB for the dense model.
 
 The solvers match `topo_nav_env.solve` on the dense model (same convergence rule, values equal to
 rounding). ``backend="numba"`` runs the contraction compiled (the ``[fast]`` extra) with the same
