@@ -592,11 +592,11 @@ class TabularTeam:
             raise ValueError(
                 "the world's reward table holds non-finite values: the learners need finite rewards"
             )
-        optimal = self.optimal_mask()  # (here, so that its warning names the caller's line)
-        if self.backend == "numba":
+        if self.backend == "numba":  # (it checks the env before computing the mask)
             from cql_agents.fast import learn_compiled
 
             return learn_compiled(self, total_timesteps, callback, log_interval, progress_bar)
+        optimal = self.optimal_mask()
         env, adapter, training = self.env, self.adapter, self.training
         if training.needs_reset:
             training.observations, training.infos = env.reset(seed=self.env_seed)
