@@ -694,6 +694,8 @@ class TabularTeam:
         training = self.training
         if training.optimal is not None or self.optimal_metric is False:
             return training.optimal
+        if self.optimal_metric is None and training.warned_optimal:
+            return None  # found unavailable (and said so) at an earlier learn
         if self.adapter.model is not None:
             training.optimal = optimal_action_mask(self.adapter.model)
             return training.optimal
