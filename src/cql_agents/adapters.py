@@ -157,11 +157,14 @@ class _HashedKey:
         if found is None:
             found = len(self.index)
             if found >= self.limit:
-                raise ValueError(
-                    f"the state keys of {self.label} reached max_states={self.limit}: {self.advice}"
-                )
+                raise self.full_error()
             self.index[key] = found
         return found
+
+    def full_error(self) -> ValueError:
+        return ValueError(
+            f"the state keys of {self.label} reached max_states={self.limit}: {self.advice}"
+        )
 
     def find(self, values) -> int:
         return self.index.get(_hashable(values), UNSEEN)
@@ -325,6 +328,7 @@ class EnvAdapter:
         self._keys = self._make_keys()
         self._absent: _HashedKey | None = None  # joint keys with agents gone (dense keys only)
         self.sparse = False  # `sparse_keys`: dense key ranges numbered as seen instead
+        self._pose_key: _DenseKey | None = None  # `pose_key`, made on first use
         self._check_integer_observations()
 
     # ------------------------------------------------------------------ state keys
@@ -350,6 +354,24 @@ class EnvAdapter:
             for key, label in zip(self._keys, labels, strict=True)
         ]
         self.sparse = True
+
+    def states_full_error(self) -> ValueError:
+        """The error of a state key numbered past ``max_states`` (sparse tables)."""
+        key = self._keys[0]
+        assert isinstance(key, _HashedKey)  # (sparse tables)
+        return key.full_error()
+
+    def pose_key(self, observations: dict) -> int:
+        """The joint-pose index the compiled tables are keyed by (`key_is_joint_pose`, or sparse
+        tables keyed by the world's joint pose), from the first agent's observation: every
+        robot observes the same joint pose there."""
+        assert self.counts is not None  # (a topo_nav world: the compiled backend checked)
+        if self._pose_key is None:
+            self._pose_key = _DenseKey(np.zeros(self.counts.num_robots), self.counts.pose_counts)
+        for agent in self.agents:
+            if agent in observations:
+                return self._pose_key(_observation_part(observations[agent]))
+        raise ValueError("observations are empty: the state key needs some agent's")
 
     def sparse_joint_states(self) -> np.ndarray:
         """The joint state of each row of sparse tables keyed by the world's joint pose

@@ -186,6 +186,12 @@ class TabularLearner:
         """Bytes of one state's tables as arrays (`tables`, the compiled backend's records)."""
         return 16 * self.width + 8
 
+    def python_state_bytes(self) -> int:
+        """Bytes of one state's tables as this learner's Python lists, at the most (every value
+        its own object: 32 bytes a Q-value, 36 a count, 56 a list): what loading the compiled
+        backend's tables into it costs (`TabularTeam.learners`)."""
+        return 148 + 68 * self.width
+
     def buffer_bytes(self) -> int:
         """Bytes of the replay buffer as arrays when full (0 without replay)."""
         return self.buffer.full_bytes() if self.buffer is not None else 0
@@ -301,6 +307,9 @@ class CoordinatedQLearner(TabularLearner):
 
     def state_bytes(self) -> int:
         return super().state_bytes() + 8 * self.m
+
+    def python_state_bytes(self) -> int:
+        return super().python_state_bytes() + 640 + 8 * self.m  # a deque: blocks of 64 entries
 
     def table_specs(self, rows: range) -> dict[str, TableSpec]:
         return {

@@ -64,12 +64,13 @@ from cql_agents.learners import (
 )
 from cql_agents.metrics import IntervalStats, Logger, optimal_action_mask
 from cql_agents.progress import ProgressLine
-from cql_agents.replay import MAX_COUNT, TableSpec, check_count, check_spec
+from cql_agents.replay import MAX_COUNT, TableSpec, check_count, check_spec, check_values
 from cql_agents.schedules import as_integer
 from cql_agents.streams import BLOCK, UniformStream
 
 BACKENDS = ("python", "numba")
 _ABSENT = object()  # marks an agent without an observation
+JOINT_STATES = "joint_states"  # a model file's rows' joint states (sparse, joint-pose keys)
 SAVE_LEVEL = 1  # zlib level of saved models: tables of millions of states in seconds, not minutes
 META_SHARE = 8  # a model file's metadata may declare max_table_bytes / META_SHARE bytes (its
 # numpy string takes 4 bytes a character, the parsed JSON several times that)
@@ -251,6 +252,8 @@ class TabularTeam:
         self._check_table_bytes(rows)
         for learner, count in zip(self._learners, rows, strict=True):
             learner.ensure_states(count)
+        if tables == "sparse":
+            self._warn_state_capacity()
         self.predict_streams = [
             UniformStream(np.random.default_rng(seeds[2 + 2 * k]))
             for k in range(len(self._learners))
@@ -268,9 +271,23 @@ class TabularTeam:
     @property
     def learners(self) -> list[TabularLearner]:
         """The robots' learners (CentralQ: the one controller). After compiled learning their
-        tables are loaded from the kernel's arrays (``compiled``) on first read."""
-        if self.compiled is not None:
-            compiled, self.compiled = self.compiled, None
+        tables are loaded from the kernel's arrays (``compiled``) on first read, if their
+        Python lists fit ``max_table_bytes`` (else a ValueError with the estimate): `predict`,
+        `act`, `observe`, `save` and evaluation read the kernel's arrays as they are, so only
+        this property and the Python backend's `learn` convert them."""
+        compiled = self.compiled
+        if compiled is not None:
+            needed = compiled.python_bytes()
+            if needed > self.max_table_bytes:
+                raise ValueError(
+                    f"the Python learners' tables of these {compiled.rows:,} states would take "
+                    f"about {_gib(needed)}, more than max_table_bytes={self.max_table_bytes:,} "
+                    f"({_gib(self.max_table_bytes)}): the compiled tables stay current "
+                    "(predict, act, observe, save and evaluate_compiled read them as they are); "
+                    "raise max_table_bytes to convert them"
+                )
+            self.compiled = None
+            self.training.pending_keys = None  # an `act`'s keys were the compiled rows'
             compiled.write_back()
         return self._learners
 
@@ -318,6 +335,30 @@ class TabularTeam:
                 )
                 learner.ensure_states(key + 1)
         return keys
+
+    def _warn_state_capacity(self) -> None:
+        """Sparse tables: a warning, when the team is made, if ``max_table_bytes`` holds fewer
+        visited states than ``max_states`` (learning then stops with the budget's error once
+        more are visited), with the cost of a state on this backend and how many fit."""
+        if self.backend == "numba" and self._compiles():
+            from cql_agents.fast.state import state_bytes
+
+            per_state = state_bytes(self)
+        else:
+            per_state = self._table_bytes([1] * len(self._learners)) - self._buffer_bytes()
+        fitting = max(0, self.max_table_bytes - self._buffer_bytes()) // per_state
+        if fitting >= self.adapter.max_states:
+            return
+        warnings.warn(
+            f"{type(self).__name__}'s tables take {per_state:,} bytes a visited state "
+            f"({self.adapter.num_joint_actions:,} joint actions, backend={self.backend!r}): "
+            f"max_table_bytes={self.max_table_bytes:,} ({_gib(self.max_table_bytes)}) holds "
+            f"{fitting:,} states of the {self.adapter.max_states:,} that max_states allows, and "
+            "learning stops with an error once more are visited; raise max_table_bytes, or "
+            "use a learner with smaller rows (IndependentQ, a smaller history m)",
+            UserWarning,
+            stacklevel=3,
+        )
 
     def _table_bytes(self, rows: list[int], per_state: list[int] | None = None) -> int:
         """Bytes of the learners' tables with ``rows[k]`` states of ``per_state[k]`` bytes
@@ -441,8 +482,22 @@ class TabularTeam:
 
         Keys come from `observations` (so a loop may step another instance of the same world),
         except with ``state_key="state"`` or a `state_fn`, read from the team's env."""
+        if self.compiled is not None:
+            state = self.adapter.pose_key(observations)
+            self.training.pending_keys = [state] * len(self._learners)
+            self.compiled = self.compiled.reserve(self)
+            joint = self.compiled.decide(state, True, True, self.compiled.streams)
+            return self._own_actions(joint, observations)
         self.training.pending_keys = self._keys_of(observations)
         return self._decide(self.training.pending_keys, observations, infos, explore=True)
+
+    def _own_actions(self, joint: int, observations: dict) -> dict[str, int]:
+        """Each agent in `observations`: its own action in joint action `joint`."""
+        starts = self.adapter.action_starts
+        own = self.adapter.own_actions(joint)
+        return {
+            a: own[i] + starts[i] for i, a in enumerate(self.adapter.agents) if a in observations
+        }
 
     def observe(
         self,
@@ -458,13 +513,57 @@ class TabularTeam:
         Each action is one its agent's Discrete space contains (an int, a numpy integer or a
         0-d integer array; not a bool)."""
         self.adapter.check_actions(actions)
-        self._check_rewards(rewards)
+        team_reward = self._check_rewards(rewards)
+        if self.compiled is not None:
+            if self._observe_compiled(
+                observations, actions, rewards, next_observations, terminations, team_reward
+            ):
+                return
+            self.training.pending_keys = None  # (the compiled rows' keys)
         keys = self.training.pending_keys
         if keys is None:
             keys = self._keys_of(observations)
         next_keys = self._keys_of(next_observations)
         self._update(keys, self.adapter.joint_index(actions), rewards, next_keys, terminations)
         self.training.pending_keys = None
+
+    def _observe_compiled(
+        self,
+        observations: dict,
+        actions: dict,
+        rewards: dict,
+        next_observations: dict,
+        terminations: dict,
+        team_reward: bool,
+    ) -> bool:
+        """`observe` on the kept compiled tables; False (nothing done) for a transition they
+        cannot take as it is: an agent without its next observation, or robots sharing one
+        table (CQL, JointActionQ) told different rewards or terminations."""
+        agents = self.adapter.agents
+        if any(agent not in next_observations for agent in agents):
+            return False
+        ended = [bool(terminations.get(agent)) for agent in agents]
+        reward_list = [rewards.get(agent, 0.0) for agent in agents]
+        compiled = self.compiled
+        assert compiled is not None  # (the caller checked)
+        if compiled.arrays.distinct == 1:
+            if not (team_reward and len(set(ended)) == 1):
+                return False
+            reward_list, ended = reward_list[:1], [any(ended)]
+        if not all(agent in rewards for agent in agents):
+            return False
+        keys = self.training.pending_keys
+        state = keys[0] if keys is not None else self.adapter.pose_key(observations)
+        self.compiled = compiled = compiled.reserve(self)
+        compiled.update(
+            state,
+            self.adapter.joint_index(actions),
+            reward_list,
+            self.adapter.pose_key(next_observations),
+            ended,
+        )
+        self.training.pending_keys = None
+        return True
 
     def _check_rewards(self, rewards: dict) -> bool:
         """Whether every agent got the first agent's reward; ValueError naming the agent for a
@@ -551,6 +650,18 @@ class TabularTeam:
                 f"state= is only for models keyed by env.state() or a state_fn; this one is keyed "
                 f"by {self.adapter.keyed_by!r} and uses the observations alone"
             )
+        compiled = self.compiled
+        if compiled is not None and state is None:  # the kernel's arrays, as they are
+            from cql_agents.fast.state import stream_arrays, write_streams
+
+            own = self.predict_streams if deterministic else None
+            streams = stream_arrays(own, compiled.k) if own is not None else compiled.streams
+            joint = compiled.decide(
+                self.adapter.pose_key(observations), not deterministic, False, streams
+            )
+            if own is not None:
+                write_streams(own, streams)
+            return self._own_actions(joint, observations)
         if state is not None:
             keys = self._held(
                 [self.adapter.team_key(state=state, insert=False)] * len(self.learners)
@@ -769,7 +880,7 @@ class TabularTeam:
             ),
             "predict_streams": [stream.get_state() for stream in self.predict_streams],
             "logger": self.logger.records,
-            "state_keys": self.adapter.key_tables(),
+            "state_keys": {} if self._keyed_by_joint_state() else self.adapter.key_tables(),
         }
         # CQL's and JointActionQ's robots whose tables the compiled backend keeps as one are
         # written once (`load` gives every robot that table)
@@ -782,6 +893,14 @@ class TabularTeam:
             zipfile.ZipFile(handle, "w", zipfile.ZIP_DEFLATED, compresslevel=SAVE_LEVEL) as archive,
         ):
             _write_npy(archive, "meta", np.array(json.dumps(meta, default=_json_default)))
+            if self._keyed_by_joint_state():  # the rows' joint states, in row order
+                compiled = self.compiled
+                states = (
+                    compiled.joint_states()
+                    if compiled is not None
+                    else self.adapter.sparse_joint_states()
+                )
+                _write_npy(archive, JOINT_STATES, states)
             for k, learner in enumerate(self._learners[: 1 if shared else None]):
                 compiled = self.compiled
                 tables = compiled.tables(k, lazy=True) if compiled is not None else learner.tables()
@@ -845,6 +964,27 @@ class TabularTeam:
                 raise ValueError(f"{path}: {error}") from None
         return team
 
+    def _keyed_by_joint_state(self) -> bool:
+        """Whether the tables are sparse rows of the world's joint states (saved as the array
+        `JOINT_STATES`, not as hashed keys)."""
+        return self.adapter.sparse and self.adapter.keyed_by == "model"
+
+    def _read_joint_states(self, file: _ModelFile) -> np.ndarray | None:
+        """The saved rows' joint states (sparse tables keyed by the joint pose), checked:
+        distinct joint states of this world, at most ``max_states``; None for a file that
+        numbers them as hashed keys (older files) or for other tables."""
+        if JOINT_STATES not in file.names() or not self._keyed_by_joint_state():
+            return None
+        adapter = self.adapter
+        states = file.read(JOINT_STATES, (np.int64, (range(adapter.max_states + 1),)))
+        assert adapter.counts is not None  # (keyed by the joint pose of a topo_nav world)
+        check_values(JOINT_STATES, states, 0, adapter.counts.num_states)
+        if len(np.unique(states)) != len(states):
+            raise ValueError(f"its {JOINT_STATES} number some joint state twice")
+        if meta_keys := adapter.key_tables():
+            raise ValueError(f"it numbers its states twice: {JOINT_STATES} and {sorted(meta_keys)}")
+        return states
+
     def _check_signature(self, path: str | Path, saved: dict, hyper: dict) -> None:
         saved, current = dict(saved), self.adapter.signature()
         if isinstance(saved.get("num_states"), int | None):  # files from before per-robot keys
@@ -869,10 +1009,13 @@ class TabularTeam:
         values before the learners see them."""
         self.adapter.load_key_tables(meta["state_keys"])
         adapter = self.adapter
+        joint_states = self._read_joint_states(file)
         tables_of = range(len(adapter.agents)) if self.central and adapter.per_agent else None
         ranges = []
         for k in range(len(self.learners)):
             known = max(adapter.known_keys(i) for i in (tables_of or [k]))
+            if joint_states is not None:
+                known = len(joint_states)
             low = adapter.num_states(k) or 0
             ranges.append(range(low, max(low, known) + 1))
         self._check_table_bytes([rows.stop - 1 for rows in ranges])
@@ -880,13 +1023,15 @@ class TabularTeam:
             {f"robot{k}/{name}": spec for name, spec in learner.table_specs(rows).items()}
             for k, (learner, rows) in enumerate(zip(self.learners, ranges, strict=True))
         ]
-        unexpected = sorted(file.names() - {"meta"} - {n for spec in specs for n in spec})
+        known_names = {"meta", JOINT_STATES, *(n for spec in specs for n in spec)}
+        unexpected = sorted(file.names() - known_names)
         if unexpected:
             raise ValueError(f"it holds arrays this {type(self).__name__} has not: {unexpected}")
         shared = meta["shared_tables"]
         if shared and (len(self.learners) == 1 or not type(self.learners[0]).joint_table):
             raise ValueError("its shared_tables flag is set, but these learners' tables differ")
-        if shared and any(not name.startswith(("meta", "robot0/")) for name in file.names()):
+        robot0 = ("meta", JOINT_STATES, "robot0/")
+        if shared and any(not name.startswith(robot0) for name in file.names()):
             raise ValueError("its shared_tables flag is set, but it holds other robots' tables")
         first: dict[str, np.ndarray] | None = None
         loaded = []
@@ -901,6 +1046,8 @@ class TabularTeam:
             loaded.append(tables)
         compiled = self.backend == "numba" and self._compiles()
         if not compiled:  # (the compiled backend takes the arrays as they are, below)
+            if joint_states is not None:
+                adapter.number_joint_states(joint_states)
             for learner, tables in zip(self.learners, loaded, strict=True):
                 learner.load_tables(tables)
         for name, streams in (
@@ -916,7 +1063,7 @@ class TabularTeam:
         if compiled:  # straight into the kernel's arrays: no Python lists of a big table
             from cql_agents.fast.state import compiled_tables
 
-            self.compiled = compiled_tables(self, loaded)
+            self.compiled = compiled_tables(self, loaded, joint_states)
 
     def _compiles(self) -> bool:
         """Whether the compiled backend can take this team's tables (else `learn` says why)."""

@@ -44,7 +44,8 @@ def test_sparse_tables_identical_to_python(name):
     numba = cls(warehouse(), seed=11, tables="sparse", backend="numba")
     numba.learn(20_000, log_interval=1_000)
     assert numba.compiled is not None  # the tables stayed the kernel's
-    rows = len(numba.adapter.key_tables()["hashed0"])
+    rows = numba.compiled.rows  # numbered in the kernel: the state keys take them on conversion
+    assert numba.adapter.key_tables() == {}
     assert 100 < rows < warehouse().joint_counts().num_states  # visited states only
     assert_same(keyed(python), keyed(numba))
     assert numba.compiled is None  # reading the learners loaded the tables into Python
@@ -75,14 +76,14 @@ def test_unseen_states_in_compiled_evaluation_act_uniformly():
     the predict stream), compiled as in Python; evaluation numbers no state."""
     python = CQL(warehouse(), seed=5, tables="sparse").learn(300, log_interval=100)
     numba = CQL(warehouse(), seed=5, tables="sparse", backend="numba").learn(300, log_interval=100)
-    held = len(numba.adapter.key_tables()["hashed0"])
+    held = numba.compiled.rows
     expected = evaluate(python, warehouse(), episodes=10, seed=0, reseed=False)
     got = evaluate_compiled(numba, warehouse(), 10, seed=0)
     assert expected.mean_length == got["length"].mean()
     assert expected.mean_discounted_return == pytest.approx(
         got["discounted_return"].mean(), abs=1e-12
     )
-    assert len(numba.adapter.key_tables()["hashed0"]) == held
+    assert numba.compiled.rows == held
     assert_same(
         [s.get_state() for s in python.predict_streams],
         [s.get_state() for s in numba.predict_streams],
@@ -129,12 +130,13 @@ def test_max_states_stops_compiled_learning_as_python():
 def test_table_budget_stops_growth():
     """Growing sparse tables stay within max_table_bytes: the error gives the estimate."""
     options = {"tables": "sparse", "buffer_size": 1_000, "max_table_bytes": 200_000}
-    team = CQL(warehouse(), seed=0, backend="numba", **options)
+    with pytest.warns(UserWarning, match="holds 523 states of the 1,444"):  # said up front
+        team = CQL(warehouse(), seed=0, backend="numba", **options)
     with pytest.raises(ValueError, match=r"tables would take .* max_table_bytes=200,000"):
         team.learn(50_000)
     # the kernel's records: one table shared by both robots, 256 bytes a state:
     # (200,000 - 66,000 bytes of replay buffers) / 256 = 523 states at most
-    assert 400 < len(team.adapter.key_tables()["hashed0"]) <= 523
+    assert 400 < team.compiled.rows <= 523
 
 
 def test_three_robots_sparse_identical_to_python():

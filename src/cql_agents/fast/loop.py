@@ -1501,3 +1501,28 @@ def evaluate(episodes, hyper, env, belief, streams, learners, layout, scratch, r
         returns[e, 0], returns[e, 1] = discounted, total
         counts[e, 0], counts[e, 1], counts[e, 2] = 1 if terminated else 0, collisions, length
     return episodes
+
+
+@njit(cache=True, _nrt=False)
+def decide(state, explore, insert, hyper, env, learners, layout, streams, scratch):
+    """One decision of the team at learner state `state` (`state.CompiledTables.decide`):
+    `TabularTeam.act` (`explore` and `insert`: a state first seen gets a row) or `predict`
+    (not `insert`: a state the tables do not hold plays `unseen_action`). Returns the joint
+    action (CentralQ: its controller's), the robots' own actions in ``scratch.actions``."""
+    key = _numbered(state, hyper, learners, layout) if insert else _row(state, learners.keys)
+    return _decide_team(
+        state, key, explore, SPECULATE_NONE, hyper, env, learners, layout, streams, scratch
+    )
+
+
+@njit(cache=True, _nrt=False)
+def update(state, joint, rewards, next_state, ended, hyper, learners, layout, streams, scratch):
+    """`TabularTeam.observe` of one transition (`state.CompiledTables.update`): both states
+    numbered when first seen, then table r's `_observe` with ``rewards[r]`` and ``ended[r]``
+    (one update of a shared table). The caller leaves room for two rows."""
+    key = _numbered(state, hyper, learners, layout)
+    key2 = _numbered(next_state, hyper, learners, layout)
+    for r in range(learners.distinct):
+        _observe(
+            r, key, joint, rewards[r], key2, ended[r], hyper, learners, layout, streams, scratch
+        )

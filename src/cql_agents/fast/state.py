@@ -8,9 +8,11 @@ belief wrapper (`BeliefStateWrapper(world, output="mls")`) adds its constant tab
 (`filter_tables()`, see `belief_tables`) and its sensor and filter state (`get_sim_state()` /
 `set_sim_state()`, see `belief_state`): its Generator is read by the kernel in place. The
 team keeps the kernel's arrays between calls (``team.compiled``, a `CompiledTables`): learning
-in chunks, `evaluate_compiled` and `save` read them as they are, and reading ``team.learners``
-loads them into the Python tables, so that `predict`, the Python backend and user loops continue
-from exactly where the kernel stopped. The arrays are laid out for the kernel (one record per
+in chunks grows them in place (rows and replay slots are allocated up front, lent page by page),
+`predict`, `act` and `observe` run the kernel's single decisions and updates on them
+(`loop.decide`, `loop.update`), `evaluate_compiled` and `save` read them as they are; only
+reading ``team.learners`` (within the table budget) loads them into the Python tables, so that
+the Python backend continues from exactly where the kernel stopped. The arrays are laid out for the kernel (one record per
 state, see `state_records`; the dense model's outcome records, `env_tables`, or the robots'
 motion rows, `motion_tables`); sparse tables number their states in a hash table (`loop.Keys`),
 with rows for every state ``max_states`` allows within the budget (lent page by page); CQL's and JointActionQ's robots, whose joint-action rows get the same
@@ -232,6 +234,22 @@ _ENV_STUB = loop.EnvTables(
     initial=np.ones(1),
 )
 _MOTION_STUB = _motion_arrays(1, 1, 1, 1)
+
+
+def _env_stub(num_joint: int) -> loop.Env:
+    """The env argument of the kernel's single decisions (`CompiledTables.decide`), which
+    read no env: the stub tables, in the types of a real one."""
+    return loop.Env(
+        factored=True,
+        tables=_ENV_STUB,
+        motion=_MOTION_STUB,
+        rng=np.random.default_rng(0),
+        buf=np.zeros(ENV_BLOCK),
+        ints=np.zeros(6, dtype=np.int64),
+        block=ENV_BLOCK,
+        max_cycles=1,
+        num_joint=int(num_joint),
+    )
 
 
 def check_env(team) -> tuple[Any, Any]:
@@ -494,6 +512,25 @@ def state_records(num_states: int, num_robots: int, width: int, m: int, counts, 
     return views["q"], views["n_sa"], views["n_s"], views["hist"]
 
 
+def _record_bytes(algo: int, distinct: int, num_robots: int, width: int, m: int, counts) -> int:
+    """Bytes a state of the kernel's tables takes: its record (`state_records`) and, for
+    DistributedQ, its policy row."""
+    history = _small_int(max(m, width - 1)) if algo == loop.CQL else None
+    # (two rows: numpy leaves the stride of an axis of length 1 unspecified)
+    record = state_records(2, distinct, width, m, counts, history)[0]
+    return record.strides[0] + (8 * num_robots if algo == loop.DISTRIBUTED_Q else 0)
+
+
+def state_bytes(team) -> int:
+    """Bytes a visited state will take in the kernel's tables of a new `team` (whose robots'
+    tables are still equal: CQL's and JointActionQ's are kept once)."""
+    algo, robots = _algorithm(team), _robots(team)
+    shared = algo in (loop.CQL, loop.JOINT_ACTION_Q) and len(robots) > 1
+    m = robots[0].m if algo == loop.CQL else 1
+    width = max(robot.width for robot in robots)
+    return _record_bytes(algo, 1 if shared else len(robots), len(robots), width, m, np.int32)
+
+
 def _robots(team) -> list:
     """The team's learner objects, without loading the compiled tables into them (reading
     `TabularTeam.learners` would)."""
@@ -519,16 +556,19 @@ class CompiledTables:
         replay: bool = True,
         rows: int = 0,
         tables: list[dict[str, np.ndarray]] | None = None,
+        joint_states: np.ndarray | None = None,
     ) -> None:
         """The team's tables packed for a call of `total_timesteps` steps (`replay`: with the
         replay rings), with room for `rows` states; a kept `team.compiled` is copied as it is
         (tables grown, counts widened), else `tables` (checked ones, as `tables()` gives
-        them: a loaded file's) or the Python learners' tables are converted."""
+        them: a loaded file's, with sparse tables its rows' `joint_states`) or the Python
+        learners' tables are converted."""
         robots = _robots(team)
         previous = team.compiled
         # (a weak reference: the team holds these tables, and a cycle would keep gigabytes
         # alive after the team is dropped, until the garbage collector's next full pass)
         self._team, self.robots, self.algo = weakref.ref(team), robots, algo
+        self._call_args: tuple[loop.Hyper, loop.Env, loop.Scratch] | None = None
         num_robots, num_joint = len(robots), robots[0].num_joint
         width = np.array([learner.width for learner in robots], dtype=np.int64)
         if previous is None:
@@ -559,13 +599,8 @@ class CompiledTables:
                 capacity = max(capacity, len(previous.arrays.keys.states))
         distinct = 1 if shared else num_robots
         if team.adapter.sparse:
-            # (two rows: numpy leaves the stride of an axis of length 1 unspecified)
-            record = state_records(2, distinct, int(width.max()), m, counts, history)[0]
-            capacity = team.table_rows_within_budget(
-                capacity,
-                held + 3,
-                record.strides[0] + (8 * num_robots if algo == loop.DISTRIBUTED_Q else 0),
-            )
+            record = _record_bytes(algo, distinct, num_robots, int(width.max()), m, counts)
+            capacity = team.table_rows_within_budget(capacity, held + 3, record)
         q, n_sa, n_s, hist = state_records(capacity, distinct, int(width.max()), m, counts, history)
         # DistributedQ's policy (-1: none yet); a stub for the others, which never read it
         policy_rows = capacity if algo == loop.DISTRIBUTED_Q else 1
@@ -583,9 +618,7 @@ class CompiledTables:
                     gmin[r] = t["global_min"]
                 if "policy" in t:
                     policy[:held, r] = t["policy"]
-            ring, counters = _replay_arrays(
-                robots[:distinct], tables[:distinct], total_timesteps if replay else None
-            )
+            ring, counters = _replay_arrays(robots[:distinct], tables[:distinct], replay)
         else:  # the kernel's records as they are (the rows' rings too), row block by block
             old = previous.arrays
             for begin in range(0, held, COPY_ROWS):
@@ -597,9 +630,7 @@ class CompiledTables:
                     hist[rows_] = old.hist[rows_, :distinct]
             policy[: min(held, policy_rows)] = old.policy[: min(held, policy_rows)]
             gmin[:] = old.gmin[:distinct]
-            ring, counters = _grown_ring(
-                robots[0], old, distinct, total_timesteps if replay else None
-            )
+            ring, counters = _kept_ring(old, distinct)
         if shared:  # every robot's row reads the one table: a robot axis of stride 0
             q, n_sa, n_s, hist = (_on_every_robot(a, num_robots, 1) for a in (q, n_sa, n_s, hist))
             gmin = _on_every_robot(gmin, num_robots, 0)
@@ -609,7 +640,9 @@ class CompiledTables:
             keys = _grown_keys(previous.arrays.keys, capacity)
             explored = previous.arrays.explored
         else:
-            keys = _keys(team, capacity)
+            if joint_states is None and team.adapter.sparse:
+                joint_states = team.adapter.sparse_joint_states()
+            keys = _keys(joint_states, capacity, float(team.config.q_init))
             explored = np.array([learner.explored for learner in robots], dtype=np.bool_)
         self.arrays = loop.Learners(
             q=q,
@@ -635,8 +668,7 @@ class CompiledTables:
         if previous is not None:
             self.streams = previous.streams
         else:
-            k = robots[0].k if algo == loop.CQL else 1
-            self.streams = stream_arrays([learner.stream for learner in robots], k)
+            self.streams = stream_arrays([learner.stream for learner in robots], self.k)
 
     @property
     def team(self):
@@ -646,22 +678,28 @@ class CompiledTables:
         return team
 
     @property
+    def k(self) -> int:
+        """The draws a decision may take beyond a refill (CQL's sample size; 1 otherwise)."""
+        return self.robots[0].k if self.algo == loop.CQL else 1
+
+    def reserve(self, team) -> CompiledTables:
+        """These tables, or the team's new ones where they lacked room for a step: the rows
+        one step may number (`_reserve_rows`) and a count type that takes one more step."""
+        compiled = self if self.fits(1) else CompiledTables(team, self.algo, 1)
+        team.compiled = compiled
+        return _reserve_rows(team, compiled, self.algo, 1)
+
+    @property
     def rows(self) -> int:
         """The states the tables hold."""
         keys = self.arrays.keys
         return int(keys.held[0]) if keys.on else len(self.arrays.q)
 
     def fits(self, total_timesteps: int) -> bool:
-        """Whether the counts' integer type and the replay rings take `total_timesteps` more
-        steps (else the tables are packed again, wider)."""
+        """Whether the counts' integer type takes `total_timesteps` more steps (else the tables
+        are packed again, with int64 counts: once, after 2**31 steps at the most)."""
         largest = self.largest + self.team.num_timesteps - self.steps_at_pack
-        if largest + total_timesteps >= self.count_bound:
-            return False
-        if not self.robots[0].replay:
-            return True
-        added = int(self.arrays.counters[:, 0].max())
-        room = self.arrays.ring.s.shape[1]
-        return room >= min(self.robots[0].buffer.capacity, added + total_timesteps)
+        return largest + total_timesteps < self.count_bound
 
     def tables(self, r: int, lazy: bool = False) -> dict[str, Any]:
         """Robot r's tables as `TabularLearner.tables()` gives them; `lazy`: the per-state ones
@@ -700,20 +738,54 @@ class CompiledTables:
             )
         ]
 
-    def number_new_rows(self) -> None:
-        """Number, in the team's state keys, the rows the kernel added (sparse tables)."""
+    def joint_states(self) -> np.ndarray:
+        """Sparse tables: each row's joint state, in row order (the kernel's numbering, which
+        the team's state keys take only when the tables go to the Python learners)."""
         keys = self.arrays.keys
-        if keys.on:
-            self.team.adapter.number_joint_states(keys.states[: keys.held[0]])
+        return keys.states[: keys.held[0]]
+
+    def python_bytes(self) -> int:
+        """What the Python learners' tables of these rows would take (`write_back`)."""
+        per_state = sum(robot.python_state_bytes() for robot in self.robots[: self.arrays.distinct])
+        return self.rows * per_state
+
+    def decide(self, state: int, explore: bool, insert: bool, streams: loop.Streams) -> int:
+        """The team's joint action at learner state `state` (`loop.decide`: `TabularTeam.act`
+        with `explore` and `insert`, `predict` without `insert`), drawing from `streams`; the
+        robots' ``explored`` flags set. A new row needs room (`reserve`)."""
+        hyper, env, work = self._calls()
+        return int(
+            loop.decide(state, explore, insert, hyper, env, self.arrays, self.layout, streams, work)
+        )
+
+    def update(self, state: int, joint: int, rewards, next_state: int, ended) -> None:
+        """`TabularTeam.observe` of one transition (`loop.update`): ``rewards[r]``, ``ended[r]``
+        for each of the ``arrays.distinct`` tables."""
+        hyper, _, work = self._calls()
+        loop.update(
+            state, joint, np.asarray(rewards, dtype=np.float64), next_state,
+            np.asarray(ended, dtype=np.bool_), hyper, self.arrays, self.layout, self.streams,
+            work,
+        )  # fmt: skip
+
+    def _calls(self) -> tuple[loop.Hyper, loop.Env, loop.Scratch]:
+        """The hyperparameters, an env stub and scratch of `decide` and `update` (made once)."""
+        if self._call_args is None:
+            hyper = hyperparameters(self.team, self.algo)._replace(speculate=loop.SPECULATE_NONE)
+            num_joint = self.robots[0].num_joint
+            self._call_args = (hyper, _env_stub(num_joint), scratch(self.layout, hyper, num_joint))
+        return self._call_args
 
     def write_back(self) -> None:
-        """Load the tables, streams and flags into the Python learners."""
-        self.number_new_rows()
+        """Load the tables, streams and flags into the Python learners (and the rows' joint
+        states into the team's state keys)."""
+        if self.arrays.keys.on:
+            self.team.adapter.number_joint_states(self.joint_states())
         for r, learner in enumerate(self.robots):
             with _gc_paused():  # the new tables are many small lists: no collection per thousand
                 learner.load_tables(self.tables(r))
             learner.explored = bool(self.arrays.explored[r])
-        _set_streams([learner.stream for learner in self.robots], self.streams)
+        write_streams([learner.stream for learner in self.robots], self.streams)
 
 
 class BlockTable:
@@ -747,10 +819,13 @@ def _ordered_history(hist: np.ndarray) -> np.ndarray:
     return ordered
 
 
-def compiled_tables(team, tables: list[dict[str, np.ndarray]]) -> CompiledTables:
+def compiled_tables(
+    team, tables: list[dict[str, np.ndarray]], joint_states: np.ndarray | None
+) -> CompiledTables:
     """The kept kernel arrays of a team whose (checked) `tables` were just read from a file
-    (`TabularTeam.load` with ``backend="numba"``): its Python learners stay empty until read."""
-    return CompiledTables(team, _algorithm(team), 0, tables=tables)
+    (`TabularTeam.load` with ``backend="numba"``; sparse tables: their rows' `joint_states`):
+    its Python learners stay empty until read."""
+    return CompiledTables(team, _algorithm(team), 0, tables=tables, joint_states=joint_states)
 
 
 def _shared(algo: int, tables: list[dict]) -> bool:
@@ -773,16 +848,15 @@ def _on_every_robot(array: np.ndarray, robots: int, axis: int) -> np.ndarray:
     return np.lib.stride_tricks.as_strided(array, tuple(shape), tuple(strides))
 
 
-def _keys(team, capacity: int) -> loop.Keys:
-    """`loop.Keys` of a team's tables: with sparse tables the rows' joint states, hashed."""
-    adapter = team.adapter
-    if not adapter.sparse:
+def _keys(joint_states: np.ndarray | None, capacity: int, q_init: float) -> loop.Keys:
+    """`loop.Keys` of tables with room for `capacity` rows: dense ones (None), or sparse ones
+    whose rows hold `joint_states`, hashed."""
+    if joint_states is None:
         stub = np.zeros(1, dtype=np.int64)
         return loop.Keys(False, stub, stub, np.array([capacity], dtype=np.int64), 0.0)
-    states = adapter.sparse_joint_states()
-    keys = _empty_keys(capacity, float(team.config.q_init))
-    keys.states[: len(states)] = states
-    keys.held[0] = len(states)
+    keys = _empty_keys(capacity, q_init)
+    keys.states[: len(joint_states)] = joint_states
+    keys.held[0] = len(joint_states)
     loop.rehash(keys)
     return keys
 
@@ -824,7 +898,7 @@ def stream_arrays(streams, k: int = 1) -> loop.Streams:
     return loop.Streams(tuple(stream.rng for stream in streams), buf, pos, BLOCK)
 
 
-def _set_streams(streams, arrays: loop.Streams) -> None:
+def write_streams(streams, arrays: loop.Streams) -> None:
     """The kernel's stream buffers back into the `UniformStream`s (their Generators advanced
     in place)."""
     for stream, (pos, length), row in zip(streams, arrays.pos, arrays.buf, strict=True):
@@ -833,16 +907,18 @@ def _set_streams(streams, arrays: loop.Streams) -> None:
         )
 
 
-def _replay_arrays(learners, tables, total_timesteps: int | None) -> tuple[loop.Ring, np.ndarray]:
-    """The replay rings as ``(robot, slot)`` arrays, one per field, sized for the slots this
-    call can reach, and the ``[added, draws]`` counters (stubs without replay, or when
-    `total_timesteps` is None: a call that does not learn)."""
+def _replay_arrays(learners, tables, learns: bool) -> tuple[loop.Ring, np.ndarray]:
+    """The replay rings as ``(robot, slot)`` arrays, one per field, a slot for every transition
+    the buffers keep, and the ``[added, draws]`` counters (stubs without replay, or when the
+    tables are packed for a call that does not learn: not `learns`)."""
     num_robots = len(learners)
     counters = np.zeros((num_robots, 2), dtype=np.int64)
-    if not learners[0].replay or total_timesteps is None:
+    if not learners[0].replay or not learns:
         return loop.Ring(*(np.zeros((num_robots, 1), dtype) for dtype in DTYPES)), counters
     held = [len(t["replay_s"]) for t in tables]
-    room = min(learners[0].buffer.capacity, max(held) + total_timesteps)
+    # every slot of the buffer up front: zeroed memory the system lends page by page as the
+    # slots are first written, so that no later call copies the rings (or the tables) to grow
+    room = learners[0].buffer.capacity
     ring = loop.Ring(*(np.zeros((num_robots, room), dtype) for dtype in DTYPES))
     for r, t in enumerate(tables):
         for buffer, name in zip(ring, COLUMNS, strict=True):
@@ -851,20 +927,10 @@ def _replay_arrays(learners, tables, total_timesteps: int | None) -> tuple[loop.
     return ring, counters
 
 
-def _grown_ring(
-    learner, old: loop.Learners, distinct: int, total_timesteps: int | None
-) -> tuple[loop.Ring, np.ndarray]:
-    """`old`'s replay rings and counters (the first `distinct` robots'), with room for the
-    slots another `total_timesteps` steps reach (unchanged stubs without replay)."""
-    counters = old.counters[:distinct].copy()
-    if not learner.replay or total_timesteps is None:
-        return loop.Ring(*(a[:distinct].copy() for a in old.ring)), counters
-    held = old.ring.s.shape[1]
-    room = max(held, min(learner.buffer.capacity, int(counters[:, 0].max()) + total_timesteps))
-    ring = loop.Ring(*(np.zeros((distinct, room), dtype) for dtype in DTYPES))
-    for new, previous in zip(ring, old.ring, strict=True):
-        new[:, :held] = previous[:distinct]
-    return ring, counters
+def _kept_ring(old: loop.Learners, distinct: int) -> tuple[loop.Ring, np.ndarray]:
+    """`old`'s replay rings and counters (the first `distinct` robots'), as they are: they hold
+    a slot for every transition the buffers keep (`_replay_arrays`)."""
+    return loop.Ring(*(a[:distinct] for a in old.ring)), old.counters[:distinct].copy()
 
 
 @contextlib.contextmanager
@@ -1114,7 +1180,7 @@ def _reserve_rows(team, compiled: CompiledTables, algo: int, remaining: int) -> 
         return compiled
     limit = team.adapter.max_states
     if count > limit:
-        compiled.number_new_rows()  # raises the max_states error, as the Python loop does
+        raise team.adapter.states_full_error()  # the Python loop's error at this state
     team.compiled = CompiledTables(
         team, algo, remaining, rows=min(max(2 * capacity, count + 3), limit + 3)
     )
@@ -1125,9 +1191,8 @@ def _write_back(
     team, compiled: CompiledTables, world, wrapper, counters: loop.Progress, env: loop.Env, belief
 ) -> None:
     """The kernel's counters and env back into the team, the world and the wrapper (the
-    learners' tables stay in ``team.compiled``), and the rows it numbered into the team's state
-    keys."""
-    compiled.number_new_rows()
+    learners' tables, and with sparse tables their rows' numbering, stay in
+    ``team.compiled``)."""
     acc, facc = counters.acc, counters.facc
     team.num_timesteps = int(acc[loop.A_TIMESTEPS])
     team.training.episodes = int(acc[loop.A_TOTAL_EPISODES])
@@ -1236,7 +1301,7 @@ def evaluate_compiled(team, env, episodes: int, seed: int | None, gamma: float |
         episodes, hyper, env_arrays, belief, streams, compiled.arrays, layout,
         scratch(layout, hyper, num_joint), returns, counts,
     )  # fmt: skip
-    _set_streams(team.predict_streams, streams)
+    write_streams(team.predict_streams, streams)
     compiled.arrays.explored[:] = False  # as after `predict`
     if team.compiled is None:
         for learner in compiled.robots:

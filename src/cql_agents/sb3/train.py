@@ -56,8 +56,12 @@ _FORMAT = 1
 
 
 def _env_gamma(env) -> float | None:
-    model = getattr(getattr(env, "unwrapped", env), "model", None)
-    gamma = getattr(model, "gamma", None)
+    """The env's own discount: a topo_nav world's ``gamma`` (read without building its exact
+    model, which is over budget with 4+ robots), else an exact model's; None for other envs."""
+    base = getattr(env, "unwrapped", env)
+    gamma = getattr(base, "gamma", None)
+    if gamma is None:
+        gamma = getattr(getattr(base, "model", None), "gamma", None)
     return float(gamma) if gamma is not None else None
 
 
