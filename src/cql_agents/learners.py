@@ -186,6 +186,19 @@ class TabularLearner:
         """Bytes of one state's tables as arrays (`tables`, the compiled backend's records)."""
         return 16 * self.width + 8
 
+    def share_tables(self, first: TabularLearner) -> None:
+        """Read and write `first`'s tables from now on (robots whose rows get the same updates:
+        CQL's and JointActionQ's in a team game, which `TabularTeam` updates once)."""
+        self.q, self.n_sa, self.n_s, self.buffer = first.q, first.n_sa, first.n_s, first.buffer
+
+    def own_tables(self) -> None:
+        """Copies of the tables it shared (`share_tables`), its own from now on."""
+        self.q = [row[:] for row in self.q]
+        self.n_sa = [row[:] for row in self.n_sa]
+        self.n_s = self.n_s[:]
+        if self.buffer is not None:
+            self.buffer = self.buffer.copy()
+
     def python_state_bytes(self) -> int:
         """Bytes of one state's tables as this learner's Python lists, at the most (every value
         its own object: 32 bytes a Q-value, 36 a count, 56 a list): what loading the compiled
@@ -245,8 +258,34 @@ class CoordinatedQLearner(TabularLearner):
     ) -> None:
         self.k, self.m, self.epsilon, self.tie_break = k, m, epsilon, tie_break
         self.history: list[deque] = []
-        self._global_min, self._at_global_min = 0, 0
+        self._minimum = [0, 0]  # the least count n(s, a) and how many pairs have it
         super().__init__(*args, **kwargs)
+
+    @property
+    def _global_min(self) -> int:
+        return self._minimum[0]
+
+    @_global_min.setter
+    def _global_min(self, value: int) -> None:
+        self._minimum[0] = value
+
+    @property
+    def _at_global_min(self) -> int:
+        return self._minimum[1]
+
+    @_at_global_min.setter
+    def _at_global_min(self, value: int) -> None:
+        self._minimum[1] = value
+
+    def share_tables(self, first: TabularLearner) -> None:
+        assert isinstance(first, CoordinatedQLearner)  # (robots of one team: one class)
+        super().share_tables(first)
+        self.history, self._minimum = first.history, first._minimum
+
+    def own_tables(self) -> None:
+        super().own_tables()
+        self.history = [deque(entries, maxlen=self.m) for entries in self.history]
+        self._minimum = self._minimum[:]
 
     def ensure_states(self, count: int) -> None:
         added = max(0, count - len(self.q))
@@ -345,7 +384,7 @@ class CoordinatedQLearner(TabularLearner):
         self.history = list(map(deque, rows, repeat(self.m)))
         for s in np.flatnonzero(hist[:, -1] < 0).tolist():  # not full: the entries >= 0
             self.history[s] = deque([a for a in rows[s] if a >= 0], maxlen=self.m)
-        self._global_min, self._at_global_min = (int(x) for x in tables["global_min"])
+        self._minimum = [int(x) for x in tables["global_min"]]
 
 
 class JointActionQLearner(TabularLearner):

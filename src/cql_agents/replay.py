@@ -107,6 +107,14 @@ class ReplayBuffer:
         self.draws = d + k
         return [(((i & MASK) * WEYL) & MASK) * size >> 32 for i in range(d, d + k)]
 
+    def copy(self) -> ReplayBuffer:
+        """A buffer of its own with the same transitions and replay order."""
+        other = ReplayBuffer(self.capacity)
+        for name in COLUMNS:
+            setattr(other, name, getattr(self, name)[:])
+        other.added, other.draws = self.added, self.draws
+        return other
+
     def full_bytes(self) -> int:
         """Bytes of the transitions as arrays (`tables`) once `capacity` are held."""
         return self.capacity * sum(np.dtype(dtype).itemsize for dtype in DTYPES)

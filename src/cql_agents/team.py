@@ -238,6 +238,13 @@ class TabularTeam:
             self._make_learner(k, np.random.default_rng(seeds[1 + 2 * k]))
             for k in range(1 if self.central else len(self.adapter.agents))
         ]
+        # CQL's and JointActionQ's robots give their joint-action rows the same updates in a
+        # team game: one table for all (as the compiled backend keeps it) while that holds
+        self.shared_tables = (
+            self.learner_class.joint_table and not self.central and len(self._learners) > 1
+        )
+        for learner in self._learners[1:] if self.shared_tables else []:
+            learner.share_tables(self._learners[0])
         rows = [self.adapter.num_states(k) or 0 for k in range(len(self._learners))]
         tables = self.config.tables
         if tables == "auto":  # sparse when dense rows would not fit but a visited state does
@@ -362,14 +369,28 @@ class TabularTeam:
 
     def _table_bytes(self, rows: list[int], per_state: list[int] | None = None) -> int:
         """Bytes of the learners' tables with ``rows[k]`` states of ``per_state[k]`` bytes
-        (default: learner k's `state_bytes`) and full replay buffers."""
+        (default: learner k's `state_bytes`; a shared table counted once) and full replay
+        buffers."""
         if per_state is None:
-            per_state = [learner.state_bytes() for learner in self._learners]
-        total = sum(n * size for n, size in zip(rows, per_state, strict=True))
+            per_state = [learner.state_bytes() for learner in self._distinct()]
+        total = sum(n * size for n, size in zip(rows, per_state, strict=False))
         return total + self._buffer_bytes()
 
+    def _distinct(self) -> list[TabularLearner]:
+        """The learners whose tables are their own (the first alone while they share one)."""
+        return self._learners[:1] if self.tables_shared() else self._learners
+
+    def tables_shared(self) -> bool:
+        """Whether the robots still keep one table (`shared_tables`); a learner given tables of
+        its own since (``team.learners[k].load_tables``, say) ends the sharing for all."""
+        if self.shared_tables:
+            first = self._learners[0]
+            if any(other.q is not first.q for other in self._learners[1:]):
+                self._own_tables()
+        return self.shared_tables
+
     def _buffer_bytes(self) -> int:
-        return sum(learner.buffer_bytes() for learner in self._learners)
+        return sum(learner.buffer_bytes() for learner in self._distinct())
 
     def table_rows_within_budget(self, rows: int, minimum: int, state_bytes: int) -> int:
         """The most rows up to `rows` that the tables may hold within ``max_table_bytes``, at
@@ -389,11 +410,13 @@ class TabularTeam:
         if total <= self.max_table_bytes:
             return
         if per_state is None:
-            per_state = [learner.state_bytes() for learner in self._learners]
+            per_state = [learner.state_bytes() for learner in self._distinct()]
+        if whose is None and self.shared_tables:
+            whose = "for the robots' one table"
         buffers = self._buffer_bytes()
         parts = [
             f"{n:,} states x {size:,} bytes {whose or f'for robot {k}'}"
-            for k, (n, size) in enumerate(zip(rows, per_state, strict=True))
+            for k, (n, size) in enumerate(zip(rows, per_state, strict=False))
         ]
         if buffers:
             parts.append(
@@ -614,8 +637,21 @@ class TabularTeam:
                 key, joint, reward, key if next_key is None else next_key, ended
             )
             return
+        learners = self.learners
+        if self.tables_shared():
+            key, next_key = keys[0], next_keys[0]
+            if (
+                key is not None
+                and next_key is not None
+                and self._one_update(keys, rewards, next_keys, terminations)
+            ):
+                agent = self.adapter.agents[0]
+                terminated = bool(terminations.get(agent))
+                learners[0].observe(key, joint, rewards[agent], next_key, terminated)
+                return
+            self._own_tables()
         for agent, learner, key, next_key in zip(
-            self.adapter.agents, self.learners, keys, next_keys, strict=True
+            self.adapter.agents, learners, keys, next_keys, strict=True
         ):
             if agent in rewards and key is not None:
                 # no next observation: nothing to bootstrap from, as at a termination
@@ -624,6 +660,45 @@ class TabularTeam:
                 else:
                     terminated = bool(terminations.get(agent))
                     learner.observe(key, joint, rewards[agent], next_key, terminated)
+
+    def load_learner_tables(self, tables: list[dict[str, Any]]) -> None:
+        """Each learner's checked `tables` into its Python lists: CQL's and JointActionQ's
+        equal ones into one table for all robots (`shared_tables`), loaded once."""
+        learners = self._learners
+        share = (
+            self.learner_class.joint_table
+            and not self.central
+            and len(learners) > 1
+            and all(_equal_tables(tables[0], t) for t in tables[1:])
+        )
+        if self.shared_tables and not share:
+            self._own_tables()  # (each robot's replay buffer its own before it is loaded)
+        self.shared_tables = share
+        for k, (learner, own) in enumerate(zip(learners, tables, strict=True)):
+            if k and self.shared_tables:
+                learner.share_tables(learners[0])
+            else:
+                learner.load_tables(own)
+
+    def _one_update(self, keys: list, rewards: dict, next_keys: list, terminations: dict) -> bool:
+        """Whether every robot's update of a transition is the same one (every agent there, one
+        state key, reward, next state key and termination): a shared table takes it once."""
+        agents = self.adapter.agents
+        first = agents[0]
+        if first not in rewards:
+            return False
+        return (
+            keys.count(keys[0]) == len(keys)
+            and next_keys.count(next_keys[0]) == len(next_keys)
+            and all(a in rewards and rewards[a] == rewards[first] for a in agents)
+            and all(bool(terminations.get(a)) == bool(terminations.get(first)) for a in agents)
+        )
+
+    def _own_tables(self) -> None:
+        """Every robot's tables its own (a transition that updates them differently)."""
+        self.shared_tables = False
+        for learner in self._learners[1:]:
+            learner.own_tables()
 
     def predict(
         self, observations: dict, deterministic: bool = True, state: Any = None
@@ -884,7 +959,9 @@ class TabularTeam:
         }
         # CQL's and JointActionQ's robots whose tables the compiled backend keeps as one are
         # written once (`load` gives every robot that table)
-        shared = self.compiled is not None and self.compiled.arrays.distinct == 1
+        compiled = self.compiled
+        shared = compiled.arrays.distinct == 1 if compiled is not None else self.tables_shared()
+        shared = shared and len(self._learners) > 1
         if shared:
             meta["shared_tables"] = True
         # written member by member, tables in blocks of rows: no copy of the whole tables
@@ -1048,8 +1125,7 @@ class TabularTeam:
         if not compiled:  # (the compiled backend takes the arrays as they are, below)
             if joint_states is not None:
                 adapter.number_joint_states(joint_states)
-            for learner, tables in zip(self.learners, loaded, strict=True):
-                learner.load_tables(tables)
+            self.load_learner_tables(loaded)
         for name, streams in (
             ("streams", [learner.stream for learner in self.learners]),
             ("predict_streams", self.predict_streams),
@@ -1074,6 +1150,13 @@ class TabularTeam:
         except (ValueError, NotImplementedError):
             return False
         return True
+
+
+def _equal_tables(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two learners' `tables()` hold the same values (the very arrays, often)."""
+    return a.keys() == b.keys() and all(
+        a[name] is b[name] or np.array_equal(np.asarray(a[name]), np.asarray(b[name])) for name in a
+    )
 
 
 # what reading a model file may raise on a corrupt or crafted one (and the checks' ValueError)

@@ -142,12 +142,11 @@ def test_reading_the_learners_converts_only_within_the_table_budget():
 @pytest.mark.parametrize("backend", ["python", "numba"])
 def test_sparse_tables_say_when_made_how_many_states_fit(backend):
     """The cost of a visited state is known when the team is made: so is what the budget holds
-    (the kernel keeps CQL's robots' rows once; the Python estimate counts every robot's)."""
+    (both backends keep CQL's robots' rows once; the kernel's are records, Python's estimate
+    is the arrays `save` writes)."""
     probe = CQL(warehouse(), seed=0, tables="sparse", replay=0, backend=backend)
-    if backend == "numba":
-        per_state = state_bytes(probe)
-    else:
-        per_state = sum(learner.state_bytes() for learner in probe.learners)
+    numba = backend == "numba"
+    per_state = state_bytes(probe) if numba else probe.learners[0].state_bytes()
     message = rf"{per_state:,} bytes a visited state .* holds 9 states of the 1,444"
     with pytest.warns(UserWarning, match=message):
         CQL(warehouse(), seed=0, tables="sparse", replay=0, backend=backend,

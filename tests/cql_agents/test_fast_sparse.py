@@ -100,16 +100,15 @@ def test_save_from_the_kernels_tables_loads_on_either_backend(tmp_path):
     numba.save(tmp_path / "numba.npz")
     assert numba.compiled is not None
     with np.load(tmp_path / "python.npz") as a, np.load(tmp_path / "numba.npz") as b:
-        # the robots' one table is written once (robot0/...) with meta's shared_tables flag
-        assert sorted(b.files) == sorted(n for n in a.files if not n.startswith("robot1/"))
+        # both backends write the robots' one table once (robot0/...), with the flag
+        assert sorted(b.files) == sorted(a.files)
+        assert not any(n.startswith("robot1/") for n in a.files)
         for name in b.files:
-            if name == "meta":  # equal but for the log's timing columns and the flag
-                assert_same({**untimed(a[name]), "shared_tables": True}, untimed(b[name]))
+            if name == "meta":  # equal but for the log's timing columns
+                assert untimed(a[name])["shared_tables"] is True
+                assert_same(untimed(a[name]), untimed(b[name]))
             else:
                 assert_same(a[name].tolist(), b[name].tolist())
-        robot1 = {n.removeprefix("robot1/"): a[n].tolist() for n in a.files if "robot1/" in n}
-        robot0 = {n.removeprefix("robot0/"): a[n].tolist() for n in a.files if "robot0/" in n}
-        assert_same(robot0, robot1)  # (what the flag stands for)
     on_python = JointActionQ.load(tmp_path / "numba.npz", warehouse())
     on_numba = JointActionQ.load(tmp_path / "python.npz", warehouse(), backend="numba")
     on_python.learn(4_000, log_interval=1_000)
@@ -130,13 +129,13 @@ def test_max_states_stops_compiled_learning_as_python():
 def test_table_budget_stops_growth():
     """Growing sparse tables stay within max_table_bytes: the error gives the estimate."""
     options = {"tables": "sparse", "buffer_size": 1_000, "max_table_bytes": 200_000}
-    with pytest.warns(UserWarning, match="holds 523 states of the 1,444"):  # said up front
+    with pytest.warns(UserWarning, match="holds 652 states of the 1,444"):  # said up front
         team = CQL(warehouse(), seed=0, backend="numba", **options)
     with pytest.raises(ValueError, match=r"tables would take .* max_table_bytes=200,000"):
         team.learn(50_000)
     # the kernel's records: one table shared by both robots, 256 bytes a state:
-    # (200,000 - 66,000 bytes of replay buffers) / 256 = 523 states at most
-    assert 400 < team.compiled.rows <= 523
+    # (200,000 - 33,000 bytes of its replay buffer) / 256 = 652 states at most
+    assert 400 < team.compiled.rows <= 652
 
 
 def test_three_robots_sparse_identical_to_python():
@@ -199,7 +198,9 @@ def test_a_shared_tables_flag_that_does_not_fit_is_refused(tmp_path):
     path = flagged(IndependentQ(warehouse(), seed=3, tables="sparse").learn(2_000), "iq.npz")
     with pytest.raises(ValueError, match="shared_tables flag is set, but these learners"):
         IndependentQ.load(path, warehouse())
-    path = flagged(CQL(warehouse(), seed=3, tables="sparse").learn(2_000), "cql.npz")
+    apart = CQL(warehouse(), seed=3, tables="sparse")
+    apart._own_tables()  # (each robot's tables saved: as after a transition that differs)
+    path = flagged(apart.learn(2_000), "cql.npz")
     with pytest.raises(ValueError, match="holds other robots' tables"):
         CQL.load(path, warehouse())
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import operator
+import warnings
 from collections import deque
 
 import numpy as np
 import pytest
+from equality import assert_same
 
 from cql_agents import CQL, CentralQ, DistributedQ, HystereticQ, IndependentQ, JointActionQ
 from cql_agents.learners import (
@@ -120,10 +122,19 @@ def _mutable_parts(obj, seen=None):
     return seen
 
 
+# what CQL's and JointActionQ's robots keep as one while every robot's update is the same one
+SHARED = ("q", "n_sa", "n_s", "buffer", "history", "_minimum")
+
+
 @pytest.mark.parametrize("cls", [CQL, JointActionQ, IndependentQ, DistributedQ, HystereticQ])
-def test_learners_share_no_mutable_object(cls):
+def test_learners_share_no_mutable_object_but_a_joint_table(cls):
     model = cls(grid(2), seed=0).learn(3_000)
     first, second = model.learners
+    assert model.shared_tables == (cls in (CQL, JointActionQ))
+    if model.shared_tables:
+        for name in SHARED:
+            assert getattr(first, name, None) is getattr(second, name, None), name
+        model._own_tables()  # (what a transition that differs between the robots does)
     # the attributes the brief names, explicitly, then everything reachable
     for name in ("q", "n_sa", "n_s", "stream", "own", "rest"):
         assert getattr(first, name) is not getattr(second, name), name
@@ -144,6 +155,32 @@ def test_learners_share_no_mutable_object(cls):
         assert isinstance(value, FROZEN)
         with pytest.raises(AttributeError):
             value.start = 0.0  # frozen dataclass (StepSize has no start: also AttributeError)
+
+
+@pytest.mark.parametrize("cls", [CQL, JointActionQ])
+def test_a_shared_table_learns_what_each_robots_own_would(cls):
+    """One update of the robots' shared table is every robot's update; the first transition
+    that differs between them (here: rewards) gives each its own copy, and learning goes on as
+    if they had never shared."""
+    shared, apart = cls(grid(3), seed=4), cls(grid(3), seed=4)
+    apart._own_tables()
+    for team in (shared, apart):
+        env = grid(3)
+        obs, _ = env.reset(seed=0)
+        for step in range(3_000):
+            actions = team.act(obs)
+            next_obs, rewards, terms, truncs, _ = env.step(actions)
+            if step >= 2_000:  # not a team game any more
+                rewards = {a: r + i for i, (a, r) in enumerate(rewards.items())}
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # (the rewards differ)
+                team.observe(obs, actions, rewards, next_obs, terms, truncs)
+            obs = next_obs if env.agents else env.reset()[0]
+    assert not shared.shared_tables
+    for a, b in zip(shared.learners, apart.learners, strict=True):
+        assert_same(a.tables(), b.tables())
+    first, second = (learner.tables() for learner in shared.learners)
+    assert not np.array_equal(first["q"], second["q"])
 
 
 @pytest.mark.parametrize("cls", [CQL, JointActionQ])

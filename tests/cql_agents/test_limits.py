@@ -86,14 +86,15 @@ def test_predict_with_state_never_grows_a_table():
 # ---------------------------------------------------------------------- table sizes
 def test_a_huge_history_is_refused_at_construction_with_the_estimate():
     """--set m=1000000000 trained to the end and lost the run at save; now the estimate says
-    so at once (2x2 grid: 16 states x (16 joint actions x 16 bytes + 8 + 8 m) per robot)."""
+    so at once (2x2 grid: 16 states x (16 joint actions x 16 bytes + 8 + 8 m) in the robots'
+    one table)."""
     start = time.perf_counter()
     with pytest.raises(ValueError) as caught:
         CQL(grid_v0.parallel_env(size=2), m=10**9, max_table_bytes=2**30)
     assert time.perf_counter() - start < 1
     message = str(caught.value)
-    assert "the learners' tables would take 238.48 GiB" in message
-    assert "16 states x 8,000,000,264 bytes for robot 0" in message
+    assert "the learners' tables would take 119.24 GiB" in message
+    assert "16 states x 8,000,000,264 bytes for the robots' one table" in message
     assert "more than max_table_bytes=1,073,741,824 (1.00 GiB" in message
     assert "lower the history length m, buffer_size or max_states" in message
 
@@ -112,9 +113,9 @@ def test_the_estimate_counts_full_replay_buffers():
 
 
 def test_hashed_tables_are_held_to_the_budget_as_they_grow():
-    budget = 2 * (16 * 9 + 8 + 8 * 12) * 30  # 30 states of both robots' CQL tables
+    budget = (16 * 9 + 8 + 8 * 12) * 30  # 30 states of the robots' one CQL table
     model = quiet(CQL, Drift(), seed=0, replay=0, max_table_bytes=budget)
-    with pytest.raises(ValueError, match=r"tables would take .*31 states x 248 bytes for robot"):
+    with pytest.raises(ValueError, match=r"would take .*31 states x 248 bytes for the robots' one"):
         model.learn(1_000)
     assert max(len(learner.q) for learner in model.learners) == 30
 

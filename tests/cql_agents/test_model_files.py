@@ -34,7 +34,9 @@ def saved(tmp_path_factory) -> dict[str, Path]:
     """Valid files to craft from: CQL with replay (global epsilon scope) and DistributedQ."""
     folder = tmp_path_factory.mktemp("models")
     paths = {"cql": folder / "cql.npz", "distributed-q": folder / "dq.npz"}
-    CQL(grid(), seed=0, replay=2, epsilon_scope="global").learn(1_500).save(paths["cql"])
+    cql = CQL(grid(), seed=0, replay=2, epsilon_scope="global")
+    cql._own_tables()  # each robot's table written apart (as after a transition that differs)
+    cql.learn(1_500).save(paths["cql"])
     DistributedQ(grid(), seed=0).learn(1_500).save(paths["distributed-q"])
     return paths
 

@@ -305,9 +305,9 @@ def test_files_that_are_not_models_say_so(tmp_path, cls):
     [
         (CQL, "meta"),
         (CQL, "robot0/q"),
-        (CQL, "robot1/history"),
+        (CQL, "robot0/history"),  # (CQL's robots share one table: saved once, as robot0's)
         (CQL, "robot0/global_min"),
-        (CQL, "robot1/replay_s2"),
+        (CQL, "robot0/replay_s2"),
         (DistributedQ, "robot1/policy"),
         (HystereticQ, "robot0/n_sa"),
     ],

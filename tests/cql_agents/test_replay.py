@@ -78,9 +78,13 @@ def test_replay_zero_is_online_q_learning_without_a_buffer():
 
 @pytest.mark.parametrize("cls", [CQL, IndependentQ])
 def test_robots_replay_the_same_transitions(cls):
-    """Each robot keeps its own buffer; with the same data they replay the same slots, so joint
-    tables (CQL) stay equal, and so do the counters and rings of every learner."""
-    team = cls(grid_v0.parallel_env(size=3), seed=2, replay=3, buffer_size=500).learn(5_000)
+    """Each robot keeps its own buffer (CQL's robots, whose one table gets every robot's
+    update, one for all); with the same data they replay the same slots, so joint tables (CQL)
+    stay equal, and so do the counters and rings of every learner."""
+    team = cls(grid_v0.parallel_env(size=3), seed=2, replay=3, buffer_size=500)
+    if cls is CQL:
+        team._own_tables()  # (each robot's tables its own, as after a transition that differs)
+    team.learn(5_000)
     first, second = (learner.tables() for learner in team.learners)
     assert team.learners[0].buffer is not team.learners[1].buffer
     names = ("q", "n_sa", "n_s", "replay_s", "replay_joint", "replay_counters")

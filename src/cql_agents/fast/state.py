@@ -574,7 +574,9 @@ class CompiledTables:
         if previous is None:
             if tables is None:
                 with _gc_paused():
-                    tables = [learner.tables() for learner in robots]
+                    first = robots[0].tables()  # (one table while the robots share one)
+                    shared = team.tables_shared()
+                    tables = [first if shared else r.tables() for r in robots]
             held = len(tables[0]["q"])
             largest = max(int(t[key].max(initial=0)) for t in tables for key in ("n_sa", "n_s"))
             # CQL's and JointActionQ's robots update one joint-action row identically (one
@@ -779,11 +781,15 @@ class CompiledTables:
     def write_back(self) -> None:
         """Load the tables, streams and flags into the Python learners (and the rows' joint
         states into the team's state keys)."""
+        team = self.team
         if self.arrays.keys.on:
-            self.team.adapter.number_joint_states(self.joint_states())
+            team.adapter.number_joint_states(self.joint_states())
+        with _gc_paused():  # the new tables are many small lists: no collection per thousand
+            tables = [
+                self.tables(min(r, self.arrays.distinct - 1)) for r in range(len(self.robots))
+            ]
+            team.load_learner_tables(tables)
         for r, learner in enumerate(self.robots):
-            with _gc_paused():  # the new tables are many small lists: no collection per thousand
-                learner.load_tables(self.tables(r))
             learner.explored = bool(self.arrays.explored[r])
         write_streams([learner.stream for learner in self.robots], self.streams)
 
