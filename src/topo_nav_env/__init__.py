@@ -27,7 +27,7 @@ except ImportError:  # PettingZoo < 1.27: no env registry
 
 from topo_nav_env import grid_v0, maze_v0, solve, topo_v0, vector, warehouse_v0
 from topo_nav_env.core import TeamNavEnv, World
-from topo_nav_env.maps import TopologicalMap
+from topo_nav_env.maps import MapLimits, TopologicalMap
 from topo_nav_env.model import TabularModel, build_team_model
 from topo_nav_env.planners import QMDP, MonteCarloEvaluation, QStarMLS, evaluate_monte_carlo
 from topo_nav_env.rules import TeamRules
@@ -45,6 +45,7 @@ for _name, _module in WORLDS.items():
 __all__ = [
     "QMDP",
     "WORLDS",
+    "MapLimits",
     "MonteCarloEvaluation",
     "QStarMLS",
     "TabularModel",

@@ -11,20 +11,61 @@ labelled move leads, nothing about probabilities or robots. Builders cover the u
 
 Node index is the row-major order of the free cells, top (north) row first, for grid maps, and the
 sorted order of the node names for graphs.
+
+A map may come from an untrusted file, so the builders check `MapLimits` (bytes of the text,
+nodes, line length, degree) as they read, before anything grows beyond them: a map over a cap is
+a ValueError naming the cap, found in time and memory proportional to the input. Pass a
+``MapLimits(...)`` of your own (``limits=``; `topo_nav_env.topo_v0`'s ``map_limits``) for a
+bigger map; a world's env costs about 5 KB a node with four moves, more with more.
 """
 
 from __future__ import annotations
 
+import io
 import string
 from collections import deque
 from collections.abc import Hashable, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 COMPASS = ("N", "S", "E", "W")
 _COMPASS_STEP = {"N": (-1, 0), "S": (1, 0), "E": (0, 1), "W": (0, -1)}
 _START_LETTERS = string.ascii_uppercase
 _GOAL_LETTERS = string.ascii_lowercase
+
+
+@dataclass(frozen=True)
+class MapLimits:
+    """The caps the map builders check (each a positive int; a ValueError naming the one a map
+    exceeds).
+
+    Attributes:
+        max_bytes: characters of an ASCII map's text (bytes of a map file, `topo_nav.registry`).
+        max_nodes: nodes (free cells of an ASCII map, names of a graph).
+        max_line_length: characters of one line of an ASCII map.
+        max_degree: neighbours of one node of a graph (graph motion has that many moves + 1).
+    """
+
+    max_bytes: int = 16 * 2**20
+    max_nodes: int = 100_000
+    max_line_length: int = 10_000
+    max_degree: int = 64
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"MapLimits.{f.name} must be a positive integer, got {value!r}")
+
+    def exceeded(self, name: str, what: str) -> ValueError:
+        """The error of a map that has `what` (e.g. ``"2,000 nodes"``), over cap `name`."""
+        return ValueError(
+            f"the map has {what}, over its cap {name}={getattr(self, name):,} "
+            "(topo_nav_env.maps.MapLimits)"
+        )
+
+
+DEFAULT_LIMITS = MapLimits()
 
 
 @dataclass(frozen=True)
@@ -97,35 +138,54 @@ class TopologicalMap:
 
     # ------------------------------------------------------------------ builders
     @classmethod
-    def grid(cls, rows: int, cols: int | None = None) -> TopologicalMap:
-        """A full ``rows x cols`` grid (square when `cols` is omitted)."""
+    def grid(
+        cls, rows: int, cols: int | None = None, limits: MapLimits = DEFAULT_LIMITS
+    ) -> TopologicalMap:
+        """A full ``rows x cols`` grid (square when `cols` is omitted), of at most
+        ``limits.max_nodes`` nodes."""
         cols = rows if cols is None else cols
         for name, value in (("rows", rows), ("cols", cols)):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"grid {name} must be a positive integer, got {value!r}")
-        return cls.from_ascii("\n".join("." * cols for _ in range(rows)))
+        if rows * cols > limits.max_nodes:
+            raise limits.exceeded("max_nodes", f"{rows * cols:,} nodes")
+        text = "\n".join("." * cols for _ in range(rows))
+        return cls.from_ascii(text, MapLimits(len(text), rows * cols, cols, limits.max_degree))
 
     @classmethod
-    def from_ascii(cls, text: str) -> TopologicalMap:
-        """Parse a map: ``#`` wall, ``.`` free, ``A``/``a`` start/goal of robot 0, and so on."""
-        lines = [line.rstrip() for line in text.splitlines()]
-        # blank lines around the map are layout; a blank line inside it is a row of walls
-        while lines and not lines[0]:
-            lines.pop(0)
-        while lines and not lines[-1]:
-            lines.pop()
-        if not lines:
-            raise ValueError("the ASCII map is empty")
-        width = max(len(line) for line in lines)
+    def from_ascii(cls, text: str, limits: MapLimits = DEFAULT_LIMITS) -> TopologicalMap:
+        """Parse a map: ``#`` wall, ``.`` free, ``A``/``a`` start/goal of robot 0, and so on.
+
+        Line by line, in memory proportional to the text and the nodes: a text over
+        ``limits.max_bytes`` characters, a line over ``limits.max_line_length`` or more than
+        ``limits.max_nodes`` free cells is a ValueError naming the cap, raised as soon as seen.
+        Blank lines around the map are layout; a blank line inside it is a row of walls; short
+        lines end in walls.
+        """
+        if len(text) > limits.max_bytes:
+            raise limits.exceeded("max_bytes", f"{len(text):,} characters")
         cells: list[tuple[int, int]] = []
         starts: dict[int, int] = {}
         goals: dict[int, int] = {}
-        for r, line in enumerate(lines):
-            for c, char in enumerate(line.ljust(width, "#")):
+        top = bottom = -1  # the first and last line that is not blank
+        width = 0
+        for r, line in enumerate(io.StringIO(text, newline=None)):
+            line = line.rstrip()
+            if len(line) > limits.max_line_length:
+                raise limits.exceeded(
+                    "max_line_length", f"{len(line):,} characters on line {r + 1}"
+                )
+            if not line:
+                continue
+            top = r if top < 0 else top
+            bottom, width = r, max(width, len(line))
+            for c, char in enumerate(line):
                 if char in "# ":
                     continue
+                if len(cells) == limits.max_nodes:
+                    raise limits.exceeded("max_nodes", f"more than {limits.max_nodes:,} free cells")
                 node = len(cells)
-                cells.append((r, c))
+                cells.append((r - top, c))
                 if char == ".":
                     continue
                 if char in _START_LETTERS:
@@ -134,12 +194,16 @@ class TopologicalMap:
                     marks, robot = goals, _GOAL_LETTERS.index(char)
                 else:
                     raise ValueError(
-                        f"unknown map character {char!r} at row {r}, column {c} "
+                        f"unknown map character {char!r} at row {r - top}, column {c} "
                         "(use '#' wall, '.' free, A-Z start, a-z goal)"
                     )
                 if robot in marks:
-                    raise ValueError(f"letter {char!r} appears twice (again at row {r}, col {c})")
+                    raise ValueError(
+                        f"letter {char!r} appears twice (again at row {r - top}, col {c})"
+                    )
                 marks[robot] = node
+        if top < 0:
+            raise ValueError("the ASCII map is empty")
         if not cells:
             raise ValueError("the ASCII map has no free cell")
         index = {cell: i for i, cell in enumerate(cells)}
@@ -156,14 +220,20 @@ class TopologicalMap:
             edges=tuple(edges),
             names=tuple(cells),
             cells=tuple(cells),
-            shape=(len(lines), width),
+            shape=(bottom - top + 1, width),
             starts=starts,
             goals=goals,
         )
 
     @classmethod
-    def from_adjacency(cls, adjacency: Mapping[Hashable, Iterable[Hashable]]) -> TopologicalMap:
-        """A graph map from ``{node: neighbours}``; edges are made undirected."""
+    def from_adjacency(
+        cls, adjacency: Mapping[Hashable, Iterable[Hashable]], limits: MapLimits = DEFAULT_LIMITS
+    ) -> TopologicalMap:
+        """A graph map from ``{node: neighbours}``; edges are made undirected. More than
+        ``limits.max_nodes`` nodes or a node of more than ``limits.max_degree`` neighbours is a
+        ValueError naming the cap (raised as soon as the adjacency shows it)."""
+        if len(adjacency) > limits.max_nodes:
+            raise limits.exceeded("max_nodes", f"{len(adjacency):,} nodes")
         neighbours: dict[Hashable, set[Hashable]] = {}
         for node, near in adjacency.items():
             if isinstance(near, str | bytes) or not isinstance(near, Iterable):
@@ -177,6 +247,12 @@ class TopologicalMap:
                     continue
                 neighbours[node].add(other)
                 neighbours.setdefault(other, set()).add(node)
+                for end in (node, other):
+                    if len(neighbours[end]) > limits.max_degree:
+                        degree = f"more than {limits.max_degree:,} neighbours of node {end!r:.40}"
+                        raise limits.exceeded("max_degree", degree)
+            if len(neighbours) > limits.max_nodes:
+                raise limits.exceeded("max_nodes", f"more than {limits.max_nodes:,} nodes")
         names = _sorted_names(neighbours)
         index = {name: i for i, name in enumerate(names)}
         edges: tuple[Mapping[Hashable, int], ...] = tuple(
@@ -186,9 +262,13 @@ class TopologicalMap:
         return cls(edges=edges, names=tuple(names))
 
     @classmethod
-    def from_networkx(cls, graph) -> TopologicalMap:
-        """A graph map from a networkx graph (directed graphs are made undirected)."""
-        return cls.from_adjacency({node: list(graph.neighbors(node)) for node in graph.nodes})
+    def from_networkx(cls, graph, limits: MapLimits = DEFAULT_LIMITS) -> TopologicalMap:
+        """A graph map from a networkx graph (directed graphs are made undirected), within
+        `limits` as `from_adjacency`."""
+        if len(graph) > limits.max_nodes:
+            raise limits.exceeded("max_nodes", f"{len(graph):,} nodes")
+        adjacency = {node: list(graph.neighbors(node)) for node in graph.nodes}
+        return cls.from_adjacency(adjacency, limits)
 
 
 def _sorted_names(names: Iterable[Hashable]) -> list[Hashable]:

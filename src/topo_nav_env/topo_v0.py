@@ -29,6 +29,9 @@ two meets head-on.
 - `num_robots`: on the ring, 2 (default) to 4 robots in the layout above (at most one robot in
   two places, so the team can move round); with a map or starts of one's own, a check that they
   define that many robots.
+- `map_limits`: the caps a map given as text, adjacency or graph is built within
+  (`topo_nav_env.maps.MapLimits`: 16 MiB of text, 100,000 nodes, lines of 10,000 characters,
+  64 neighbours a node); a map over one is a ValueError naming it.
 - `motion`: "graph", "compass" or "oriented" (default: compass for ASCII maps, graph otherwise);
   `success_prob` (0.9) for graph and compass moves; `start_headings` for oriented motion.
 - obs_type: 'pose' (default), 'one_hot' or 'coords', see TeamNavEnv.
@@ -42,7 +45,7 @@ from collections.abc import Hashable, Mapping, Sequence
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from topo_nav_env.core import TeamNavEnv, World, check_positive_int
-from topo_nav_env.maps import TopologicalMap
+from topo_nav_env.maps import DEFAULT_LIMITS, MapLimits, TopologicalMap
 from topo_nav_env.maze_v0 import lettered_goals, start_poses
 from topo_nav_env.motion import MOTIONS
 
@@ -68,16 +71,17 @@ def ring_routes(num_robots: int = 2) -> tuple[tuple[int, ...], tuple[int, ...]]:
     return starts, tuple((s + 4) % 8 for s in starts)
 
 
-def as_map(world_map) -> TopologicalMap:
-    """A `TopologicalMap` from ASCII text, an adjacency mapping or a networkx graph."""
+def as_map(world_map, limits: MapLimits = DEFAULT_LIMITS) -> TopologicalMap:
+    """A `TopologicalMap` from ASCII text, an adjacency mapping or a networkx graph, built within
+    `limits` (`topo_nav_env.maps.MapLimits`)."""
     if isinstance(world_map, TopologicalMap):
         return world_map
     if isinstance(world_map, str):
-        return TopologicalMap.from_ascii(world_map)
+        return TopologicalMap.from_ascii(world_map, limits)
     if isinstance(world_map, Mapping):
-        return TopologicalMap.from_adjacency(world_map)
+        return TopologicalMap.from_adjacency(world_map, limits)
     if hasattr(world_map, "neighbors") and hasattr(world_map, "nodes"):
-        return TopologicalMap.from_networkx(world_map)
+        return TopologicalMap.from_networkx(world_map, limits)
     raise TypeError(
         "world_map must be ASCII text, an adjacency dict, a networkx graph or a TopologicalMap, "
         f"got {type(world_map).__name__}"
@@ -96,6 +100,7 @@ class raw_env(TeamNavEnv):
         success_prob: float = 0.9,
         start_headings: Sequence[str] | None = None,
         num_robots: int | None = None,
+        map_limits: MapLimits = DEFAULT_LIMITS,
         **kwargs,
     ) -> None:
         if world_map is None:
@@ -106,7 +111,7 @@ class raw_env(TeamNavEnv):
         if num_robots is not None:
             num_robots = check_num_robots(num_robots)
         self.expected_robots = num_robots
-        self.topology = as_map(world_map)
+        self.topology = as_map(world_map, map_limits)
         if motion is None:
             motion = "graph" if self.topology.cells is None else "compass"
         if motion not in MOTIONS:
