@@ -149,9 +149,14 @@ def _options(args: argparse.Namespace) -> dict:
     for name in ("eval_interval", "eval_episodes", "final_episodes", "log_interval"):
         if getattr(args, name, None) is not None:
             options[name] = getattr(args, name)
-    if getattr(args, "map", None):
-        options["map"] = str(Path(args.map).resolve())
+    options.update(_map_option(args))
     return options
+
+
+def _map_option(args: argparse.Namespace) -> dict:
+    """``{"map": the --map path resolved}`` (the user's links followed: the file itself is then
+    opened without following any, `topo_nav.safe_files`), or ``{}``."""
+    return {"map": str(Path(args.map).resolve())} if getattr(args, "map", None) else {}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -268,7 +273,7 @@ def cmd_envs(args: argparse.Namespace) -> None:
     budget = int(available_memory() * DEFAULT_BUDGET_FRACTION)
     rows, over = [], False
     for name, entry in registry.ENVS.items():
-        options = {"map": args.map} if name == "topo" and args.map else {}
+        options = _map_option(args) if name == "topo" else {}
         if entry.needs_map and not options:
             rows.append((name, "-", "-", "-", "-", entry.description))
             continue
@@ -380,7 +385,7 @@ def cmd_render(args: argparse.Namespace) -> None:
     else:
         if not args.env:
             raise CLIError("render needs --env NAME or --run RUN")
-        options = {"map": args.map} if args.map else {}
+        options = _map_option(args)
         env = registry.make_env_fn(args.env, options, robots=args.robots, render_mode=mode)()
         name = registry.world_name(args.env, args.robots)
         policy, label = OptimalPolicy(env), "the Q*-optimal policy"

@@ -31,8 +31,10 @@ from pathlib import Path
 from typing import Any
 
 from cql_agents.team import ALGORITHMS, TabularTeam
+from topo_nav.safe_files import UnsafeFileError, read_bounded
 from topo_nav_env import grid_v0, maze_v0, topo_v0, warehouse_v0
 from topo_nav_env.factored import FactoredGame, optimal_values
+from topo_nav_env.maps import DEFAULT_LIMITS
 from topo_nav_env.model import JointCounts, ModelTooLargeError, check_budget_bytes
 from topo_nav_env.planners import QMDP, QStarMLS
 from topo_nav_env.solve import optimal_q
@@ -107,13 +109,22 @@ def _maze_belief(options: dict, **kwargs):
 def _topo(options: dict, **kwargs):
     if "map" not in options:
         raise ValueError("env topo needs a map: --map FILE (an ASCII map or a JSON adjacency file)")
-    return topo_v0.parallel_env(**load_map(str(options["map"])), **_common(options), **kwargs)
+    path = str(options["map"])
+    world = load_map(path)
+    try:
+        world["world_map"] = topo_v0.as_map(world["world_map"])
+    except ValueError as error:
+        raise ValueError(f"map file {path}: {error}") from None
+    return topo_v0.parallel_env(**world, **_common(options), **kwargs)
 
 
 def _map_bytes(path: str) -> bytes:
-    """The map file's bytes, read afresh (a run records their hash, `map_sha256`)."""
+    """The map file's bytes, read afresh (a run records their hash, `map_sha256`) as
+    `topo_nav.safe_files` reads: not a link, a regular file, at most ``MapLimits.max_bytes``."""
     try:
-        return Path(path).read_bytes()
+        return read_bounded(path, DEFAULT_LIMITS.max_bytes, "max_bytes, the cap of a map file")
+    except UnsafeFileError as error:
+        raise ValueError(f"cannot read map file: {error}") from None
     except OSError as error:
         raise ValueError(f"cannot read map file {path}: {error.strerror or error}") from None
 
@@ -139,7 +150,7 @@ def load_map(path: str) -> dict:
         return {"world_map": text}
     try:
         data = json.loads(text)
-    except json.JSONDecodeError as error:
+    except (json.JSONDecodeError, RecursionError) as error:
         raise ValueError(f"map file {path} is not valid JSON: {error}") from None
     if not isinstance(data, dict):
         raise ValueError(f"map file {path}: expected a JSON object, got {type(data).__name__}")

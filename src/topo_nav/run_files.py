@@ -11,13 +11,16 @@ renames it into place: a reader sees the old file or the new one, never half of 
 holds an exclusive ``fcntl.flock`` on a lock file (one per run directory, ``LOCK``; one per sweep
 output directory): a second writer gets an `InUseError` at once rather than writing over the
 first. The kernel drops the lock when its process dies, so a killed run leaves none behind.
+
+Every file here is opened through `topo_nav.safe_files`: no symbolic links, regular files only,
+reads bounded by a cap; a run directory that is a symbolic link is refused, naming it.
 """
 
 from __future__ import annotations
 
 import csv
 import fcntl
-import hashlib
+import io
 import json
 import math
 import os
@@ -27,12 +30,21 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from cql_agents.metrics import write_csv
+from topo_nav.safe_files import (
+    MAX_METRICS_BYTES,
+    MAX_SUMMARY_BYTES,
+    UnsafeFileError,
+    check_real_dir,
+    open_lock,
+    opened,
+    read_bounded,
+    sha256_of,
+)
 from topo_nav.spec import RunSpec
 from topo_nav.summary import RunSummary
 
 SUMMARY, METRICS, LOCK = "summary.json", "metrics.csv", ".lock"
 TMP_SUFFIX = ".tmp"
-MAX_SUMMARY_BYTES = 1 << 24  # a summary is a few kB; anything this big is not one
 METRIC_COLUMNS = (
     "step",
     "cumulative_reward",
@@ -79,23 +91,32 @@ def locked(path: Path, what: str) -> Iterator[None]:
     """Hold an exclusive lock on the file `path` (created) while the block runs.
 
     Raises `InUseError` naming `what`, the lock file and the holder's pid when another open
-    file holds it (another process, or this one through another ``locked``).
+    file holds it (another process, or this one through another ``locked``); a lock file that
+    is a link, not a regular file or hard-linked elsewhere is an `UnsafeFileError`
+    (`topo_nav.safe_files.open_lock`): only the lock file itself is ever written.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+") as handle:
+    with open_lock(path) as handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "?"
+            holder = handle.read(64).decode(errors="replace").strip() or "?"
             raise InUseError(
                 f"{what} is in use by another topo-nav process (pid {holder}, lock file {path}): "
                 "wait for it to finish or choose another directory"
             ) from None
         handle.truncate(0)
-        handle.write(f"{os.getpid()}\n")
+        handle.write(f"{os.getpid()}\n".encode())
         handle.flush()
         yield  # closing the file releases the lock
+
+
+def check_run_dir(run_dir: Path) -> None:
+    """A `RunFileError` naming `run_dir` when it is a symbolic link."""
+    try:
+        check_real_dir(run_dir, "run directory")
+    except UnsafeFileError as error:
+        raise RunFileError(str(error)) from None
 
 
 def prepare_run_dir(run_dir: Path) -> None:
@@ -152,31 +173,48 @@ def inside(run_dir: Path, name: str) -> Path:
 
 
 def file_record(path: Path) -> dict[str, int | str]:
-    """``{"size": bytes, "sha256": hex digest}`` of a file."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return {"size": path.stat().st_size, "sha256": digest.hexdigest()}
+    """``{"size": bytes, "sha256": hex digest}`` of a regular file (not a link)."""
+    with opened(path) as handle:
+        return {"size": os.fstat(handle.fileno()).st_size, "sha256": sha256_of(handle)}
 
 
 def verify_files(run_dir: Path, files: dict[str, dict], required: tuple[str, ...] = ()) -> None:
     """Check that every file of `files` (`file_record` by name) is inside `run_dir` and has the
     recorded size and sha256, and that `required` are among them; a `RunFileError` names the
-    first that is not."""
+    first that is not. Each is opened as `topo_nav.safe_files.opened` opens files (a link or a
+    file that is not regular is refused), its size checked before it is hashed."""
     for name in required:
         if name not in files:
             raise RunFileError(f"{run_dir / SUMMARY} records no size and hash of {name}")
     for name, recorded in files.items():
-        path = inside(run_dir, name)
-        if not path.is_file():
-            raise RunFileError(f"{run_dir / name} is missing")
-        size = path.stat().st_size
+        inside(run_dir, name)
+        path = run_dir / name
         expected = recorded.get("size") if isinstance(recorded, dict) else None
-        if size != expected:
-            raise RunFileError(f"{run_dir / name} has {size:,} bytes, {SUMMARY} records {expected}")
-        if file_record(path)["sha256"] != recorded.get("sha256"):
-            raise RunFileError(f"{run_dir / name} differs from what {SUMMARY} records (sha256)")
+        with _run_file(path), opened(path) as handle:
+            size = os.fstat(handle.fileno()).st_size
+            if size != expected:
+                raise RunFileError(f"{path} has {size:,} bytes, {SUMMARY} records {expected}")
+            if sha256_of(handle) != recorded.get("sha256"):
+                raise RunFileError(f"{path} differs from what {SUMMARY} records (sha256)")
+
+
+@contextmanager
+def _run_file(path: Path) -> Iterator[None]:
+    """Errors of reading the run file `path` in the block as `RunFileError`s naming it."""
+    try:
+        yield
+    except FileNotFoundError:
+        raise RunFileError(f"{path} is missing") from None
+    except UnsafeFileError as error:
+        raise RunFileError(str(error)) from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise RunFileError(f"cannot read {path}: {error}") from None
+
+
+def _read_text(path: Path, cap: int, cap_name: str) -> str:
+    """The UTF-8 text of the run file `path`, at most `cap` bytes; a `RunFileError` else."""
+    with _run_file(path):
+        return read_bounded(path, cap, cap_name).decode()
 
 
 def write_metrics(path: Path, rows: list[dict]) -> None:
@@ -184,17 +222,18 @@ def write_metrics(path: Path, rows: list[dict]) -> None:
 
 
 def read_metrics(path: Path) -> list[dict]:
-    """Rows of a ``metrics.csv`` as floats (``nan`` for empty or missing values); a
-    `RunFileError` naming the file and line for anything else."""
+    """Rows of a ``metrics.csv`` (at most `MAX_METRICS_BYTES`) as floats (``nan`` for empty or
+    missing values); a `RunFileError` naming the file and line for anything else."""
+    text = _read_text(path, MAX_METRICS_BYTES, "MAX_METRICS_BYTES, the cap of a metrics file")
     try:
-        with open(path, newline="") as handle:
+        with io.StringIO(text, newline="") as handle:
             reader = csv.DictReader(handle)
             if "step" not in (reader.fieldnames or ()):
                 raise RunFileError(f"{path} has no step column: not a metrics file")
             rows = []
             for line, row in enumerate(reader, start=2):
                 rows.append({k: _number(v, path, line) for k, v in row.items()})
-    except (OSError, UnicodeDecodeError, csv.Error) as error:
+    except csv.Error as error:
         raise RunFileError(f"cannot read {path}: {error}") from None
     return rows
 
@@ -213,17 +252,11 @@ def write_summary(run_dir: Path, summary: RunSummary) -> None:
 
 
 def load_summary(run_dir: str | Path) -> RunSummary:
-    """The summary in `run_dir`; a `RunFileError` naming the file and what is wrong with it."""
+    """The summary in `run_dir` (at most `MAX_SUMMARY_BYTES`); a `RunFileError` naming the
+    file and what is wrong with it, or the run directory when it is a symbolic link."""
+    check_run_dir(Path(run_dir))
     path = Path(run_dir) / SUMMARY
-    try:
-        size = path.stat().st_size
-        text = path.read_text() if size <= MAX_SUMMARY_BYTES else None
-    except FileNotFoundError:
-        raise RunFileError(f"{path} is missing") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise RunFileError(f"cannot read {path}: {error}") from None
-    if text is None:
-        raise RunFileError(f"{path} has {size:,} bytes: too large for a run summary")
+    text = _read_text(path, MAX_SUMMARY_BYTES, "MAX_SUMMARY_BYTES, the cap of a run summary")
     try:
         data = json.loads(text)
     except (ValueError, RecursionError) as error:  # ValueError: JSONDecodeError

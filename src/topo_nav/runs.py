@@ -31,6 +31,7 @@ from topo_nav.run_files import (
     METRICS,
     SUMMARY,
     RunFileError,
+    check_run_dir,
     file_record,
     inside,
     load_summary,
@@ -61,8 +62,10 @@ def package_version() -> str | None:
 
 
 def train_run(spec: RunSpec, run_dir: str | Path, progress_bar: bool = False) -> RunSummary:
-    """Train `spec` and write its files into `run_dir` (created); returns the summary."""
+    """Train `spec` and write its files into `run_dir` (created; a `RunFileError` when it is a
+    symbolic link); returns the summary."""
     run_dir = Path(run_dir)
+    check_run_dir(run_dir)
     with locked(run_dir / LOCK, f"run directory {run_dir}"):
         return _train_locked(spec, run_dir, progress_bar)
 
