@@ -84,6 +84,8 @@ def parse_value(text: str) -> Any:
         return json.loads(text)
     except json.JSONDecodeError:
         return text
+    except RecursionError:
+        raise argparse.ArgumentTypeError(f"{text:.20}... nests too deep") from None
 
 
 def parse_assignment(text: str) -> tuple[str, Any]:

@@ -26,10 +26,14 @@ from typing import Any, TypedDict
 
 from topo_nav import registry
 
+MAX_OPTION_DEPTH = 16  # lists in lists of an option value (a summary from elsewhere may nest)
 
-def _freeze(value: Any) -> Any:
+
+def _freeze(value: Any, depth: int = 0) -> Any:
     if isinstance(value, list | tuple):
-        return tuple(_freeze(v) for v in value)
+        if depth == MAX_OPTION_DEPTH:
+            raise ValueError(f"option values must not nest lists over {MAX_OPTION_DEPTH} deep")
+        return tuple(_freeze(v, depth + 1) for v in value)
     if isinstance(value, dict):
         raise ValueError(f"option values must be scalars or lists, got {value!r}")
     return value

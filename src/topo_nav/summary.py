@@ -2,11 +2,11 @@
 
 `RunSummary.to_dict` writes the 27 keys of ``summary.json`` in their order; `RunSummary.from_dict`
 reads them back, checking that the file holds an object whose values have the fields' types
-(a ValueError naming the key; a KeyError names a missing one). Keys added later may be missing
-(``references`` and ``steps_to_reference`` in runs written before the reference planners,
-``map_sha256`` and ``files`` in runs written before resume checked the files, ``robots`` in
-runs written before teams could grow: the env's default team), so existing run directories load
-unchanged.
+(a ValueError naming the key; a KeyError names a missing one) and nesting at most `MAX_DEPTH`
+levels. Keys added later may be missing (``references`` and ``steps_to_reference`` in runs
+written before the reference planners, ``map_sha256`` and ``files`` in runs written before
+resume checked the files, ``robots`` in runs written before teams could grow: the env's default
+team), so existing run directories load unchanged.
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ TIME_FIELDS = ("wall_time", "train_time", "eval_time", "steps_per_second", "fini
 _LATER_KEYS = ("references", "steps_to_reference", "map_sha256", "files")
 # the final evaluation's numbers the tables and the CLI read
 EVALUATION_KEYS = ("episodes", "success_rate", "collision_rate", "mean_discounted_return")
+# objects and arrays in objects and arrays: a summary nests 6 levels (an option's lists more)
+MAX_DEPTH = 32
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,8 @@ class RunSummary:
         ValueError a value of the wrong type."""
         if not isinstance(data, dict):
             raise ValueError(f"expected a JSON object, got {_json_type(data)}")
+        if _nests_deeper(data, MAX_DEPTH):
+            raise ValueError(f"its objects and arrays nest over {MAX_DEPTH} levels deep")
         hints = get_type_hints(cls)
         values: dict[str, Any] = {}
         for f in fields(cls):
@@ -151,6 +155,19 @@ class RunSummary:
     def to_json(self) -> str:
         """``summary.json``'s text (numpy scalars as numbers, tuples and sets as lists)."""
         return json.dumps(self.to_dict(), indent=2, default=_json_default) + "\n"
+
+
+def _nests_deeper(value: Any, limit: int) -> bool:
+    """Whether JSON `value` nests objects and arrays over `limit` levels (no recursion)."""
+    stack = [(value, 0)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, dict | list):
+            if depth == limit:
+                return True
+            children = item.values() if isinstance(item, dict) else item
+            stack.extend((child, depth + 1) for child in children)
+    return False
 
 
 def _has_type(value: Any, hint: Any) -> bool:

@@ -221,6 +221,40 @@ def test_a_symlinked_finished_run_is_neither_resumed_nor_loaded(run_copy, tmp_pa
     one_error(cli("eval", link), "is a symbolic link")
 
 
+# ---------------------------------------------------------------------- deep JSON
+def _deep(depth: int) -> str:
+    return "[" * depth + "]" * depth
+
+
+DEEP = _deep(500)  # json.loads takes 500 arrays deep; recursing over them failed
+
+
+@pytest.mark.parametrize("where", ["spec.options", "hyperparameters"])
+def test_a_deeply_nested_summary_is_named_and_treated_as_unfinished(run_copy, where):
+    summary = json.loads((run_copy / "summary.json").read_text())
+    table = summary["spec"]["options"] if where == "spec.options" else summary["hyperparameters"]
+    table["deep"] = "DEEP"
+    text = json.dumps(summary).replace('"DEEP"', DEEP)
+    (run_copy / "summary.json").write_text(text)
+    one_error(cli("eval", run_copy), "summary.json is not a run summary", "nest over")
+    script = (
+        "import sys; from topo_nav.runs import finished_summary; from topo_nav.spec import RunSpec\n"
+        f"spec = RunSpec.from_dict({json.dumps(SPEC.to_dict())})\n"
+        f"sys.exit(finished_summary(spec, {str(run_copy.parent)!r}) is not None)"
+    )
+    run = confined(sys.executable, "-c", script)
+    assert run.returncode == 0 and "nest over 32 levels deep; it will run again" in run.stderr
+
+
+@pytest.mark.parametrize("depth", [500, 5000])  # 5000: beyond what json.loads can read
+def test_a_deeply_nested_option_on_the_command_line_is_one_error_line(tmp_path, depth):
+    argv = ("train", "--env", "grid-2x2", "--out", tmp_path / "x", "--set", f"x={_deep(depth)}")
+    run = cli(*argv)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode in (1, 2) and len(lines) == 1, run.stderr
+    assert "nest" in lines[0] and "unexpected" not in lines[0], lines[0]
+
+
 # ---------------------------------------------------------------------- huge maps
 def _ascii_square(path: Path, side: int) -> Path:
     rows = ["." * side for _ in range(side)]
