@@ -765,19 +765,60 @@ class TeamNavEnv(ParallelEnv):
         }
 
     def set_sim_state(self, state: dict[str, Any]) -> None:
-        """Continue from `state` (a `get_sim_state` value)."""
-        joint = int(state["state"])
-        if not 0 <= joint < self._dynamics.num_states:
-            raise ValueError(f"state {joint} is outside 0..{self._dynamics.num_states - 1}")
-        unknown = [a for a in state["agents"] if a not in self.possible_agents]
+        """Continue from `state` (a `get_sim_state` value), checked before anything changes: a
+        value `get_sim_state` could not have given is a ValueError naming the field (uniforms
+        floats in [0, 1), at most a block; state an integer joint index; cycles an integer in
+        0..max_cycles; last_collision a bool; agents none or every agent, once each)."""
+        uniforms, joint, cycles, collision, agents = self._checked_sim_state(state)
+        self._uniforms, self._next_uniform = uniforms, 0
+        self._set_state(joint)
+        self._cycles = cycles
+        self.last_collision = collision
+        self.agents = agents
+        self._reset_called = True
+
+    def _checked_sim_state(self, state: Any) -> tuple[list[float], int, int, bool, list[str]]:
+        """The fields of a `set_sim_state` value as plain values, or the ValueError."""
+        if not isinstance(state, dict):
+            raise ValueError(f"a sim state is a dict, got {type(state).__name__}")
+        missing = [
+            k for k in ("uniforms", "state", "cycles", "last_collision", "agents") if k not in state
+        ]
+        if missing:
+            raise ValueError(f"the sim state lacks {missing}")
+        uniforms = state["uniforms"]
+        if not isinstance(uniforms, list | tuple) or len(uniforms) > UNIFORM_BLOCK:
+            raise ValueError(f"uniforms must be a list of at most {UNIFORM_BLOCK} draws")
+        for u in uniforms:
+            if not isinstance(u, float) or not 0.0 <= u < 1.0:  # (NaN fails the range too)
+                raise ValueError(f"uniforms hold {u!r}, not a float in [0, 1)")
+        joint = self._checked_index("state", state["state"], self._dynamics.num_states - 1)
+        cycles = self._checked_index("cycles", state["cycles"], self.max_cycles)
+        collision = state["last_collision"]
+        if not isinstance(collision, bool | np.bool_):
+            raise ValueError(f"last_collision must be a bool, got {collision!r}")
+        agents = state["agents"]
+        if not isinstance(agents, list | tuple) or any(not isinstance(a, str) for a in agents):
+            raise ValueError(f"agents must be a list of agent names, got {agents!r:.80}")
+        unknown = [a for a in agents if a not in self.possible_agents]
         if unknown:
             raise ValueError(f"unknown agents {unknown}; agents are {self.possible_agents}")
-        self._uniforms, self._next_uniform = [float(u) for u in state["uniforms"]], 0
-        self._set_state(joint)
-        self._cycles = int(state["cycles"])
-        self.last_collision = bool(state["last_collision"])
-        self.agents = list(state["agents"])
-        self._reset_called = True
+        if len(set(agents)) != len(agents):
+            raise ValueError(f"agents {list(agents)} name an agent twice")
+        if agents and len(agents) != len(self.possible_agents):
+            raise ValueError(
+                f"agents must be none or all of {self.possible_agents} (the team's episode ends "
+                f"for all at once), got {list(agents)}"
+            )
+        return [float(u) for u in uniforms], joint, cycles, bool(collision), list(agents)
+
+    @staticmethod
+    def _checked_index(name: str, value: Any, high: int) -> int:
+        """`value` as an int when it is an integer (not a bool, float or string) in 0..`high`,
+        else a ValueError naming `name`."""
+        if type(value) not in _INT_TYPES or not 0 <= value <= high:
+            raise ValueError(f"{name} must be an integer in 0..{high}, got {value!r}")
+        return int(value)
 
     def _frame_args(self) -> tuple:
         poses = self._dynamics.decode(self._state)
