@@ -213,7 +213,9 @@ class TabularLearner:
     def check_tables(self, tables: dict[str, np.ndarray], prefix: str = "") -> None:
         """ValueError naming the table (`prefix` + name) unless `tables` (of `table_specs`'
         dtypes and shapes) hold what `tables` could have given: one number of states for all,
-        finite Q-values, counts in ``[0, MAX_COUNT]``, replayed indices inside the tables."""
+        finite Q-values, counts in ``[0, MAX_COUNT]``, replayed indices inside the tables, and
+        every replayed (state, action) pair counted as visited (its step size is ``1 / n **
+        omega``: both backends must be able to learn from the file alike)."""
         rows = len(tables["q"])
         for name, spec in self.table_specs(range(rows, rows + 1)).items():
             check_spec(prefix + name, tables[name].dtype, tables[name].shape, spec)
@@ -222,6 +224,15 @@ class TabularLearner:
         check_values(prefix + "n_s", tables["n_s"], 0, MAX_COUNT + 1)
         if self.buffer is not None:
             self.buffer.check_tables(tables, rows, self.num_joint, prefix)
+            states, joints = tables["replay_s"], tables["replay_joint"]
+            columns = joints if self.joint_table else np.asarray(self.own)[joints]
+            unvisited = np.flatnonzero(tables["n_sa"][states, columns] == 0)
+            if unvisited.size:
+                i = int(unvisited[0])
+                raise ValueError(
+                    f"{prefix}replay_* hold state {states[i]}, joint action {joints[i]}, which "
+                    f"{prefix}n_sa counts as never visited"
+                )
 
     def load_tables(self, tables: dict[str, np.ndarray]) -> None:
         self.q = tables["q"].tolist()
