@@ -109,7 +109,8 @@ them in the float formats).
 A pickled wrapper holds the wrapped env (itself pickled without its model), the constructor's
 arguments and the sensor's and the filter's state (`get_sim_state`), not the model nor the filter
 tables: they are rebuilt on unpickling, and the copy continues the same trajectory, in this
-process or another (SB3's ``SubprocVecEnv``, RLlib's env runners).
+process or another (SB3's ``SubprocVecEnv``, RLlib's env runners). Unpickling runs whatever code
+the pickle names: unpickle envs only from a source you trust (your own processes' pickles).
 
 ``wrapper.belief`` (a copy of the full joint vector) and ``wrapper.most_likely_state`` (joint
 index) are always available after a reset.
