@@ -243,6 +243,7 @@ class TopologicalMap:
                 )
             neighbours.setdefault(node, set())
             for other in near:
+                _check_name(other, node)
                 if other == node:
                     continue
                 neighbours[node].add(other)
@@ -269,6 +270,16 @@ class TopologicalMap:
             raise limits.exceeded("max_nodes", f"{len(graph):,} nodes")
         adjacency = {node: list(graph.neighbors(node)) for node in graph.nodes}
         return cls.from_adjacency(adjacency, limits)
+
+
+def _check_name(value: Any, node: Hashable) -> None:
+    """A ValueError naming `node` unless its neighbour `value` can name a node (hashable)."""
+    try:
+        hash(value)
+    except TypeError:
+        raise ValueError(
+            f"node {node!r:.40} lists {value!r:.40} as a neighbour, which is not a node name"
+        ) from None
 
 
 def _sorted_names(names: Iterable[Hashable]) -> list[Hashable]:

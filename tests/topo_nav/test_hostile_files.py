@@ -255,6 +255,13 @@ def test_a_deeply_nested_option_on_the_command_line_is_one_error_line(tmp_path, 
     assert "nest" in lines[0] and "unexpected" not in lines[0], lines[0]
 
 
+@pytest.mark.parametrize("depth", [500, 100_000])  # 100,000: beyond what json.loads can read
+def test_a_deeply_nested_json_map_is_one_error_line(tmp_path, depth):
+    path = tmp_path / "deep.json"
+    path.write_text('{"a": ' + _deep(depth) + ', "b": ["a"]}')
+    one_error(cli("envs", "--map", path), str(path))
+
+
 # ---------------------------------------------------------------------- huge maps
 def _ascii_square(path: Path, side: int) -> Path:
     rows = ["." * side for _ in range(side)]

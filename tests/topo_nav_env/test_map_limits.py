@@ -50,6 +50,11 @@ def test_an_adjacency_over_the_node_or_degree_cap_is_refused_naming_it():
         TopologicalMap.from_adjacency({k: ["hub"] for k in range(4)}, MapLimits(max_degree=3))
 
 
+def test_a_neighbour_that_cannot_name_a_node_is_a_value_error():
+    with pytest.raises(ValueError, match=r"node 'a' lists \['b'\] as a neighbour"):
+        TopologicalMap.from_adjacency({"a": [["b"]], "b": ["a"]})
+
+
 def test_a_networkx_graph_over_the_node_cap_is_refused_before_it_is_copied():
     with pytest.raises(ValueError, match=r"10 nodes, over its cap max_nodes=9"):
         TopologicalMap.from_networkx(nx.path_graph(10), MapLimits(max_nodes=9))
