@@ -482,7 +482,7 @@ def test_sim_state_round_trip_continues_the_same_trajectory():
         actions = {a: int(rng.integers(3)) for a in first.agents}
         a, b = first.step(actions), second.step(actions)
         assert first.joint_state == second.joint_state and a[1] == b[1] and a[4] == b[4]
-    with pytest.raises(ValueError, match="state 99999 is outside"):
+    with pytest.raises(ValueError, match="state must be an integer in 0..29583, got 99999"):
         second.set_sim_state({**first.get_sim_state(), "state": 99999})
     with pytest.raises(ValueError, match="unknown agents"):
         second.set_sim_state({**first.get_sim_state(), "agents": ["robot_7"]})
