@@ -13,7 +13,7 @@ Node index is the row-major order of the free cells, top (north) row first, for 
 sorted order of the node names for graphs.
 
 A map may come from an untrusted file, so the builders check `MapLimits` (bytes of the text,
-nodes, line length, degree) as they read, before anything grows beyond them: a map over a cap is
+nodes, line length, moves) as they read, before anything grows beyond them: a map over a cap is
 a ValueError naming the cap, found in time and memory proportional to the input. Pass a
 ``MapLimits(...)`` of your own (``limits=``; `topo_nav_env.topo_v0`'s ``map_limits``) for a
 bigger map; a world's env costs about 5 KB a node with four moves, more with more.
@@ -43,13 +43,14 @@ class MapLimits:
         max_bytes: characters of an ASCII map's text (bytes of a map file, `topo_nav.registry`).
         max_nodes: nodes (free cells of an ASCII map, names of a graph).
         max_line_length: characters of one line of an ASCII map.
-        max_degree: neighbours of one node of a graph (graph motion has that many moves + 1).
+        max_moves: nodes x (the largest degree + 1) of a graph: the rows of its graph motion
+            (a move to each neighbour and stay, for every node), what its env's size grows with.
     """
 
     max_bytes: int = 16 * 2**20
     max_nodes: int = 100_000
     max_line_length: int = 10_000
-    max_degree: int = 64
+    max_moves: int = 500_000
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -150,7 +151,7 @@ class TopologicalMap:
         if rows * cols > limits.max_nodes:
             raise limits.exceeded("max_nodes", f"{rows * cols:,} nodes")
         text = "\n".join("." * cols for _ in range(rows))
-        return cls.from_ascii(text, MapLimits(len(text), rows * cols, cols, limits.max_degree))
+        return cls.from_ascii(text, MapLimits(len(text), rows * cols, cols, limits.max_moves))
 
     @classmethod
     def from_ascii(cls, text: str, limits: MapLimits = DEFAULT_LIMITS) -> TopologicalMap:
@@ -230,11 +231,12 @@ class TopologicalMap:
         cls, adjacency: Mapping[Hashable, Iterable[Hashable]], limits: MapLimits = DEFAULT_LIMITS
     ) -> TopologicalMap:
         """A graph map from ``{node: neighbours}``; edges are made undirected. More than
-        ``limits.max_nodes`` nodes or a node of more than ``limits.max_degree`` neighbours is a
-        ValueError naming the cap (raised as soon as the adjacency shows it)."""
+        ``limits.max_nodes`` nodes or ``limits.max_moves`` moves (nodes x (largest degree + 1))
+        is a ValueError naming the cap, raised as soon as the adjacency shows it."""
         if len(adjacency) > limits.max_nodes:
             raise limits.exceeded("max_nodes", f"{len(adjacency):,} nodes")
         neighbours: dict[Hashable, set[Hashable]] = {}
+        degree = 0
         for node, near in adjacency.items():
             if isinstance(near, str | bytes) or not isinstance(near, Iterable):
                 raise ValueError(
@@ -248,10 +250,10 @@ class TopologicalMap:
                     continue
                 neighbours[node].add(other)
                 neighbours.setdefault(other, set()).add(node)
-                for end in (node, other):
-                    if len(neighbours[end]) > limits.max_degree:
-                        degree = f"more than {limits.max_degree:,} neighbours of node {end!r:.40}"
-                        raise limits.exceeded("max_degree", degree)
+                degree = max(degree, len(neighbours[node]), len(neighbours[other]))
+                if len(neighbours) * (degree + 1) > limits.max_moves:
+                    moves = f"{len(neighbours):,} nodes of up to {degree:,} neighbours (or more)"
+                    raise limits.exceeded("max_moves", moves)
             if len(neighbours) > limits.max_nodes:
                 raise limits.exceeded("max_nodes", f"more than {limits.max_nodes:,} nodes")
         names = _sorted_names(neighbours)

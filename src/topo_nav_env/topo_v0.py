@@ -31,7 +31,7 @@ two meets head-on.
   define that many robots.
 - `map_limits`: the caps a map given as text, adjacency or graph is built within
   (`topo_nav_env.maps.MapLimits`: 16 MiB of text, 100,000 nodes, lines of 10,000 characters,
-  64 neighbours a node); a map over one is a ValueError naming it.
+  500,000 graph moves, nodes x (largest degree + 1)); a map over one is a ValueError naming it.
 - `motion`: "graph", "compass" or "oriented" (default: compass for ASCII maps, graph otherwise);
   `success_prob` (0.9) for graph and compass moves; `start_headings` for oriented motion.
 - obs_type: 'pose' (default), 'one_hot' or 'coords', see TeamNavEnv.

@@ -304,7 +304,7 @@ def test_envs_refuses_a_300k_node_json_map_naming_the_cap(tmp_path):
 def test_envs_refuses_a_star_map_whose_moves_would_be_quadratic(tmp_path):
     path = tmp_path / "star.json"
     path.write_text(json.dumps({"hub": [str(i) for i in range(50_000)]}))
-    one_error(cli("envs", "--map", path), "more than 64 neighbours of node", "max_degree=64")
+    one_error(cli("envs", "--map", path), "neighbours (or more)", "max_moves=500,000")
 
 
 def test_envs_refuses_a_map_file_over_the_byte_cap_reading_at_most_the_cap(tmp_path):

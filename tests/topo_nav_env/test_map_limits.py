@@ -42,12 +42,12 @@ def test_an_adjacency_over_the_node_or_degree_cap_is_refused_naming_it():
     # named only as neighbours, the nodes are counted as they come
     with pytest.raises(ValueError, match=r"more than 5 nodes, over its cap max_nodes=5"):
         TopologicalMap.from_adjacency({0: [1, 2], 3: [4, 5]}, MapLimits(max_nodes=5))
-    star = {"hub": list(range(4))}
-    assert TopologicalMap.from_adjacency(star, MapLimits(max_degree=4)).num_nodes == 5
-    with pytest.raises(ValueError, match=r"more than 3 neighbours of node 'hub'.*max_degree=3"):
-        TopologicalMap.from_adjacency(star, MapLimits(max_degree=3))
-    with pytest.raises(ValueError, match=r"neighbours of node 'hub'.*max_degree=3"):  # as ends
-        TopologicalMap.from_adjacency({k: ["hub"] for k in range(4)}, MapLimits(max_degree=3))
+    star = {"hub": list(range(4))}  # 5 nodes x (4 + 1) moves
+    assert TopologicalMap.from_adjacency(star, MapLimits(max_moves=25)).num_nodes == 5
+    with pytest.raises(ValueError, match=r"5 nodes of up to 4 neighbours .*max_moves=24"):
+        TopologicalMap.from_adjacency(star, MapLimits(max_moves=24))
+    with pytest.raises(ValueError, match=r"5 nodes of up to 4 neighbours .*max_moves=24"):
+        TopologicalMap.from_adjacency({k: ["hub"] for k in range(4)}, MapLimits(max_moves=24))
 
 
 def test_a_neighbour_that_cannot_name_a_node_is_a_value_error():
@@ -77,7 +77,7 @@ def test_the_topo_world_builds_its_map_within_map_limits():
     assert topo_v0.parallel_env(world_map=text).world.map.num_nodes == 9  # the defaults
 
 
-@pytest.mark.parametrize("name", ["max_bytes", "max_nodes", "max_line_length", "max_degree"])
+@pytest.mark.parametrize("name", ["max_bytes", "max_nodes", "max_line_length", "max_moves"])
 @pytest.mark.parametrize("value", [0, -1, True, 2.5, None])
 def test_map_limits_are_positive_integers(name, value):
     with pytest.raises(ValueError, match=f"MapLimits.{name} must be a positive integer"):
@@ -85,7 +85,7 @@ def test_map_limits_are_positive_integers(name, value):
 
 
 def test_the_default_caps_are_the_documented_ones():
-    assert MapLimits(16 * 2**20, 100_000, 10_000, 64) == DEFAULT_LIMITS
+    assert MapLimits(16 * 2**20, 100_000, 10_000, 500_000) == DEFAULT_LIMITS
 
 
 def test_parsing_visits_each_character_once_not_rows_times_width():
