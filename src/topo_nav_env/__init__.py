@@ -13,6 +13,9 @@ Each world module (`grid_v0`, `maze_v0`, `topo_v0`, `warehouse_v0`) has `env()` 
 solved by `topo_nav_env.solve` and stepped in batches by `topo_nav_env.vector.VectorTeamEnv`.
 `topo_nav_env.planners` has the reference policies under sensor noise (Q*-MLS, QMDP on the
 belief) and their Monte-Carlo evaluation on common random numbers.
+
+Envs pickle (for worker processes); unpickling an env, like any pickle, runs whatever code the
+pickle names, so unpickle only what you or a source you trust pickled.
 """
 
 from typing import Any
@@ -27,7 +30,7 @@ except ImportError:  # PettingZoo < 1.27: no env registry
 
 from topo_nav_env import grid_v0, maze_v0, solve, topo_v0, vector, warehouse_v0
 from topo_nav_env.core import TeamNavEnv, World
-from topo_nav_env.maps import TopologicalMap
+from topo_nav_env.maps import MapLimits, TopologicalMap
 from topo_nav_env.model import TabularModel, build_team_model
 from topo_nav_env.planners import QMDP, MonteCarloEvaluation, QStarMLS, evaluate_monte_carlo
 from topo_nav_env.rules import TeamRules
@@ -45,6 +48,7 @@ for _name, _module in WORLDS.items():
 __all__ = [
     "QMDP",
     "WORLDS",
+    "MapLimits",
     "MonteCarloEvaluation",
     "QStarMLS",
     "TabularModel",
