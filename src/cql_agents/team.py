@@ -24,22 +24,19 @@ Resources and input it guards (each a clear error, before any of it is used):
   iteration when that fits the same budget (``model_budget_bytes``), else a
   `topo_nav_env.model.ModelTooLargeError` at `learn` with the estimate; a metric left
   unavailable on a topo_nav world is warned of, once per team;
-- **model files** (`load`): the archive's declared sizes are checked before anything is read,
-  every member's header before its data, then every value (dtypes, shapes against the env's
-  spaces and the hyperparameters, index ranges, counts, finite values, the metadata's JSON
-  types); a file can neither choose the backend nor any option `save` does not write.
+- **model files** (`load`, the format in `cql_agents.model_file`): the archive's declared sizes
+  are checked before anything is read, every member's header before its data, then every
+  value (dtypes, shapes against the env's spaces and the hyperparameters, index ranges,
+  counts, finite values, the metadata's JSON types); a file can neither choose the backend nor
+  any option `save` does not write.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import time
 import warnings
-import zipfile
-import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -63,30 +60,22 @@ from cql_agents.learners import (
     TabularLearner,
 )
 from cql_agents.metrics import IntervalStats, Logger, optimal_action_mask
+from cql_agents.model_file import (
+    JOINT_STATES,
+    READ_ERRORS,
+    ModelFile,
+    read_model,
+    set_stream,
+    write_model,
+)
 from cql_agents.progress import ProgressLine
-from cql_agents.replay import MAX_COUNT, TableSpec, check_count, check_spec, check_values
+from cql_agents.replay import check_count, check_values
 from cql_agents.schedules import as_integer
-from cql_agents.streams import BLOCK, UniformStream
+from cql_agents.streams import UniformStream
+from cql_agents.table_budget import TableBudget, default_table_budget, gib
 
 BACKENDS = ("python", "numba")
 _ABSENT = object()  # marks an agent without an observation
-JOINT_STATES = "joint_states"  # a model file's rows' joint states (sparse, joint-pose keys)
-SAVE_LEVEL = 1  # zlib level of saved models: tables of millions of states in seconds, not minutes
-META_SHARE = 8  # a model file's metadata may declare max_table_bytes / META_SHARE bytes (its
-# numpy string takes 4 bytes a character, the parsed JSON several times that)
-
-
-def default_table_budget() -> int:
-    """The default ``max_table_bytes``: a quarter of this machine's physical memory (2 GiB when
-    the system does not say)."""
-    try:
-        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 4
-    except (AttributeError, ValueError, OSError):  # no sysconf (Windows) or no such name
-        return 2 << 30
-
-
-def _gib(size: float) -> str:
-    return f"{size / 2**30:,.2f} GiB"
 
 
 @dataclass
@@ -195,7 +184,7 @@ class TabularTeam:
             raise ValueError(f"optimal_metric must be True, False or None, got {optimal_metric!r}")
         self.optimal_metric = None if optimal_metric is None else bool(optimal_metric)
         state_key = self.default_state_key if state_key is None else state_key
-        self.max_table_bytes = (
+        max_bytes = (
             default_table_budget()
             if max_table_bytes is None
             else check_count("max_table_bytes", max_table_bytes, 1)
@@ -228,6 +217,7 @@ class TabularTeam:
             **algorithm_options,
         )
         self.step_size, self.explore, self.temperature = self.config.schedules()
+        self.budget = TableBudget(max_bytes, self.config.buffer_size)
         self.backend = backend
         number = as_integer(seed)
         self.seed = seed if number is None else number  # saved as the JSON integer `load` takes
@@ -288,8 +278,8 @@ class TabularTeam:
             if needed > self.max_table_bytes:
                 raise ValueError(
                     f"the Python learners' tables of these {compiled.rows:,} states would take "
-                    f"about {_gib(needed)}, more than max_table_bytes={self.max_table_bytes:,} "
-                    f"({_gib(self.max_table_bytes)}): the compiled tables stay current "
+                    f"about {gib(needed)}, more than max_table_bytes={self.max_table_bytes:,} "
+                    f"({gib(self.max_table_bytes)}): the compiled tables stay current "
                     "(predict, act, observe, save and evaluate_compiled read them as they are); "
                     "raise max_table_bytes to convert them"
                 )
@@ -352,14 +342,14 @@ class TabularTeam:
 
             per_state = state_bytes(self)
         else:
-            per_state = self._table_bytes([1] * len(self._learners)) - self._buffer_bytes()
-        fitting = max(0, self.max_table_bytes - self._buffer_bytes()) // per_state
+            per_state = sum(learner.state_bytes() for learner in self._distinct())
+        fitting = self.budget.states_that_fit(per_state, self.buffer_bytes())
         if fitting >= self.adapter.max_states:
             return
         warnings.warn(
             f"{type(self).__name__}'s tables take {per_state:,} bytes a visited state "
             f"({self.adapter.num_joint_actions:,} joint actions, backend={self.backend!r}): "
-            f"max_table_bytes={self.max_table_bytes:,} ({_gib(self.max_table_bytes)}) holds "
+            f"max_table_bytes={self.max_table_bytes:,} ({gib(self.max_table_bytes)}) holds "
             f"{fitting:,} states of the {self.adapter.max_states:,} that max_states allows, and "
             "learning stops with an error once more are visited; raise max_table_bytes, or "
             "use a learner with smaller rows (IndependentQ, a smaller history m)",
@@ -367,14 +357,14 @@ class TabularTeam:
             stacklevel=3,
         )
 
-    def _table_bytes(self, rows: list[int], per_state: list[int] | None = None) -> int:
-        """Bytes of the learners' tables with ``rows[k]`` states of ``per_state[k]`` bytes
-        (default: learner k's `state_bytes`; a shared table counted once) and full replay
-        buffers."""
-        if per_state is None:
-            per_state = [learner.state_bytes() for learner in self._distinct()]
-        total = sum(n * size for n, size in zip(rows, per_state, strict=False))
-        return total + self._buffer_bytes()
+    @property
+    def max_table_bytes(self) -> int:
+        """The tables' budget in bytes (`budget`, a `cql_agents.table_budget.TableBudget`)."""
+        return self.budget.max_bytes
+
+    @max_table_bytes.setter
+    def max_table_bytes(self, value: int) -> None:
+        self.budget.max_bytes = check_count("max_table_bytes", value, 1)
 
     def _distinct(self) -> list[TabularLearner]:
         """The learners whose tables are their own (the first alone while they share one)."""
@@ -389,45 +379,25 @@ class TabularTeam:
                 self._own_tables()
         return self.shared_tables
 
-    def _buffer_bytes(self) -> int:
+    def buffer_bytes(self) -> int:
+        """Bytes of the replay buffers when full (a shared one counted once)."""
         return sum(learner.buffer_bytes() for learner in self._distinct())
 
-    def table_rows_within_budget(self, rows: int, minimum: int, state_bytes: int) -> int:
-        """The most rows up to `rows` that the tables may hold within ``max_table_bytes``, at
-        `state_bytes` a state (the compiled backend's records) and full replay buffers; at
-        least `minimum`, else the error of `_check_table_bytes`."""
-        fitting = (self.max_table_bytes - self._buffer_bytes()) // max(state_bytes, 1)
-        if fitting < minimum:
-            self._check_table_bytes([minimum], [state_bytes], "for the robots' records")
-        return int(max(minimum, min(rows, fitting)))
+    def _table_bytes(self, rows: list[int]) -> int:
+        """Bytes of the learners' tables (as arrays) with ``rows[k]`` states in distinct table
+        k, replay buffers full."""
+        per_state = [learner.state_bytes() for learner in self._distinct()]
+        return self.budget.total(rows[: len(per_state)], per_state, self.buffer_bytes())
 
-    def _check_table_bytes(
-        self, rows: list[int], per_state: list[int] | None = None, whose: str | None = None
-    ) -> None:
-        """ValueError with the estimate when the learners' tables (`_table_bytes`) would take
-        more than ``max_table_bytes``; `whose` names the rows in it (default: each robot's)."""
-        total = self._table_bytes(rows, per_state)
-        if total <= self.max_table_bytes:
-            return
-        if per_state is None:
-            per_state = [learner.state_bytes() for learner in self._distinct()]
-        if whose is None and self.shared_tables:
-            whose = "for the robots' one table"
-        buffers = self._buffer_bytes()
-        parts = [
-            f"{n:,} states x {size:,} bytes {whose or f'for robot {k}'}"
-            for k, (n, size) in enumerate(zip(rows, per_state, strict=False))
-        ]
-        if buffers:
-            parts.append(
-                f"{_gib(buffers)} of replay buffers (buffer_size={self.config.buffer_size:,})"
-            )
-        raise ValueError(
-            f"the learners' tables would take {_gib(total)} ({'; '.join(parts)}), more than "
-            f"max_table_bytes={self.max_table_bytes:,} ({_gib(self.max_table_bytes)}; default "
-            "a quarter of this machine's memory): lower the history length m, buffer_size or "
-            "max_states, use a smaller world, or raise max_table_bytes"
-        )
+    def _check_table_bytes(self, rows: list[int]) -> None:
+        """`TableBudget.check` of the learners' tables with ``rows[k]`` states in table k."""
+        distinct = self._distinct()
+        if len(distinct) == 1 and len(self._learners) > 1:
+            whose = ["for the robots' one table"]
+        else:
+            whose = [f"for robot {k}" for k in range(len(distinct))]
+        per_state = [learner.state_bytes() for learner in distinct]
+        self.budget.check(rows[: len(distinct)], per_state, self.buffer_bytes(), whose)
 
     def _allowed(self, agent: str, observations: dict, infos: dict | None) -> list[int] | None:
         mask = self.adapter.mask(agent, observations, infos)
@@ -784,12 +754,7 @@ class TabularTeam:
             return learn_compiled(self, total_timesteps, callback, log_interval, progress_bar)
         optimal = self.optimal_mask()
         env, adapter, training = self.env, self.adapter, self.training
-        if training.needs_reset:
-            training.observations, training.infos = env.reset(seed=self.env_seed)
-            training.needs_reset = False
-            training.episode_return, training.episodes, training.cumulative = 0.0, 0, 0.0
-            if training.agent_returns is not None:
-                training.agent_returns = dict.fromkeys(adapter.agents, 0.0)
+        self.begin_learning()
         observations, infos = training.observations, training.infos
         stats, start, tick = self._interval_stats(), time.perf_counter(), time.perf_counter()
         progress = ProgressLine(total_timesteps) if progress_bar else None
@@ -869,6 +834,17 @@ class TabularTeam:
             progress.close()
         return self
 
+    def begin_learning(self) -> None:
+        """Reset the env (with the team's env seed) and the episode counters when learning has
+        not started yet (either backend's `learn` calls this first)."""
+        training = self.training
+        if training.needs_reset:
+            training.observations, training.infos = self.env.reset(seed=self.env_seed)
+            training.needs_reset = False
+            training.episode_return, training.episodes, training.cumulative = 0.0, 0, 0.0
+            if training.agent_returns is not None:
+                training.agent_returns = dict.fromkeys(self.adapter.agents, 0.0)
+
     def optimal_mask(self) -> np.ndarray | None:
         """The optimal-action mask of the ``optimal_action_rate`` metric, ``mask[s, a]`` over the
         world's joint states (`cql_agents.metrics.optimal_action_mask`), or None when the
@@ -915,7 +891,7 @@ class TabularTeam:
                 "optimal_action_rate is unavailable (NaN in the logged rows): the dense model "
                 "of this world is over its budget (model_budget_bytes); optimal_metric=True "
                 f"computes the optimal actions instead ({game.describe()}: about "
-                f"{_gib(needed)} with the mask), optimal_metric=False skips them without this "
+                f"{gib(needed)} with the mask), optimal_metric=False skips them without this "
                 "warning",
                 UserWarning,
                 stacklevel=3,
@@ -964,25 +940,21 @@ class TabularTeam:
         shared = shared and len(self._learners) > 1
         if shared:
             meta["shared_tables"] = True
-        # written member by member, tables in blocks of rows: no copy of the whole tables
-        with (
-            open(path, "wb") as handle,
-            zipfile.ZipFile(handle, "w", zipfile.ZIP_DEFLATED, compresslevel=SAVE_LEVEL) as archive,
-        ):
-            _write_npy(archive, "meta", np.array(json.dumps(meta, default=_json_default)))
-            if self._keyed_by_joint_state():  # the rows' joint states, in row order
-                compiled = self.compiled
-                states = (
-                    compiled.joint_states()
-                    if compiled is not None
-                    else self.adapter.sparse_joint_states()
-                )
-                _write_npy(archive, JOINT_STATES, states)
-            for k, learner in enumerate(self._learners[: 1 if shared else None]):
-                compiled = self.compiled
-                tables = compiled.tables(k, lazy=True) if compiled is not None else learner.tables()
-                for name, table in tables.items():
-                    _write_npy(archive, f"robot{k}/{name}", table)
+        write_model(path, meta, self._saved_members(shared))
+
+    def _saved_members(self, shared: bool) -> Iterator[tuple[str, Any]]:
+        """The arrays `save` writes: sparse rows' joint states, then every robot's tables
+        (the first robot's alone when they share one), lazily: no copy of a whole table."""
+        compiled = self.compiled
+        if self._keyed_by_joint_state():  # the rows' joint states, in row order
+            if compiled is not None:
+                yield JOINT_STATES, compiled.joint_states()
+            else:
+                yield JOINT_STATES, self.adapter.sparse_joint_states()
+        for k, learner in enumerate(self._learners[: 1 if shared else None]):
+            tables = compiled.tables(k, lazy=True) if compiled is not None else learner.tables()
+            for name, table in tables.items():
+                yield f"robot{k}/{name}", table
 
     @classmethod
     def load(cls, path: str | Path, env: Any, **overrides) -> TabularTeam:
@@ -997,19 +969,7 @@ class TabularTeam:
             if overrides.get("max_table_bytes") is None
             else check_count("max_table_bytes", overrides["max_table_bytes"], 1)
         )
-        try:
-            archive = zipfile.ZipFile(path)
-        except (OSError, zipfile.BadZipFile) as error:
-            raise ValueError(f"{path} is not a saved topo-nav model: {error}") from None
-        with archive:
-            try:
-                file = _ModelFile(archive, budget)
-                text = file.read("meta", max_bytes=budget // META_SHARE)
-                if text.dtype.kind != "U" or text.shape != ():
-                    raise ValueError(f"its meta is a {text.dtype} array, not a JSON string")
-                meta = _check_meta(json.loads(str(text)))
-            except (*_READ_ERRORS, json.JSONDecodeError) as error:
-                raise ValueError(f"{path} is not a saved topo-nav model: {error}") from None
+        with read_model(path, budget) as (file, meta):
             if meta["class"] != cls.__name__:
                 raise ValueError(f"{path} holds a {meta['class']} model, not a {cls.__name__}")
             saved_hyper = meta["hyperparameters"]
@@ -1037,7 +997,7 @@ class TabularTeam:
             team._check_signature(path, meta["signature"], hyper)
             try:
                 team._load_state(file, meta)
-            except _READ_ERRORS as error:
+            except READ_ERRORS as error:
                 raise ValueError(f"{path}: {error}") from None
         return team
 
@@ -1046,7 +1006,7 @@ class TabularTeam:
         `JOINT_STATES`, not as hashed keys)."""
         return self.adapter.sparse and self.adapter.keyed_by == "model"
 
-    def _read_joint_states(self, file: _ModelFile) -> np.ndarray | None:
+    def _read_joint_states(self, file: ModelFile) -> np.ndarray | None:
         """The saved rows' joint states (sparse tables keyed by the joint pose), checked:
         distinct joint states of this world, at most ``max_states``; None for a file that
         numbers them as hashed keys (older files) or for other tables."""
@@ -1080,7 +1040,7 @@ class TabularTeam:
                     f"{saved.get(field_name)!r}, this env's is {current[field_name]!r}"
                 )
 
-    def _load_state(self, file: _ModelFile, meta: dict) -> None:
+    def _load_state(self, file: ModelFile, meta: dict) -> None:
         """Key tables, tables, streams and counters of a checked `meta` and its `file`: every
         array's header is checked against the learners' specs before its data is read, its
         values before the learners see them."""
@@ -1133,7 +1093,7 @@ class TabularTeam:
             if len(meta[name]) != len(streams):
                 raise ValueError(f"its {name} hold {len(meta[name])} states, not {len(streams)}")
             for k, (stream, state) in enumerate(zip(streams, meta[name], strict=True)):
-                _set_stream(stream, state, f"{name}[{k}]")
+                set_stream(stream, state, f"{name}[{k}]")
         self.num_timesteps = meta["num_timesteps"]
         self.logger.records = meta["logger"]
         if compiled:  # straight into the kernel's arrays: no Python lists of a big table
@@ -1157,133 +1117,6 @@ def _equal_tables(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return a.keys() == b.keys() and all(
         a[name] is b[name] or np.array_equal(np.asarray(a[name]), np.asarray(b[name])) for name in a
     )
-
-
-# what reading a model file may raise on a corrupt or crafted one (and the checks' ValueError)
-_READ_ERRORS = (
-    OSError,
-    EOFError,
-    ValueError,
-    KeyError,
-    RecursionError,
-    NotImplementedError,  # a zip member's compression method
-    RuntimeError,  # an encrypted zip member
-    zipfile.BadZipFile,
-    zlib.error,
-)
-
-
-class _ModelFile:
-    """The members of a saved model's zip archive, each read only after its declared size was
-    checked: the archive's total against the budget, then each member's npy header (dtype and
-    shape, against what the model needs) and its declared size against that header."""
-
-    def __init__(self, archive: zipfile.ZipFile, budget: int) -> None:
-        self.archive = archive
-        self.members = {info.filename: info for info in archive.infolist()}
-        total = sum(info.file_size for info in archive.infolist())
-        if total > budget:
-            raise ValueError(
-                f"its members declare {total:,} bytes uncompressed, more than "
-                f"max_table_bytes={budget:,}"
-            )
-
-    def names(self) -> set[str]:
-        return {name.removesuffix(".npy") for name in self.members}
-
-    def read(self, name: str, spec: TableSpec | None = None, max_bytes: int | None = None):
-        """Array `name`, its header checked against `spec` (or its size against `max_bytes`)
-        before its data is decompressed."""
-        info = self.members.get(f"{name}.npy")
-        if info is None:
-            raise ValueError(f"it has no array {name}")
-        with self.archive.open(info) as handle:
-            version = np.lib.format.read_magic(handle)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(handle)
-            elif version == (2, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(handle)
-            else:
-                raise ValueError(f"array {name} has npy format version {version}, not 1.0 or 2.0")
-            size = handle.tell() + dtype.itemsize * math.prod(shape)
-        if dtype.hasobject:
-            raise ValueError(f"array {name} holds Python objects")
-        if spec is not None:
-            check_spec(name, dtype, shape, spec)
-        if max_bytes is not None and size > max_bytes:
-            raise ValueError(f"array {name} takes {size:,} bytes, more than {max_bytes:,}")
-        if info.file_size != size:
-            raise ValueError(f"array {name} declares {info.file_size:,} bytes, its header {size:,}")
-        with self.archive.open(info) as handle:
-            return np.lib.format.read_array(handle, allow_pickle=False)
-
-
-def _check_meta(meta: Any) -> dict:
-    """`meta` if it has the JSON types `save` writes (ValueError naming the field); the
-    hyperparameters' values and the streams' states are checked where they are used."""
-    if not isinstance(meta, dict):
-        raise ValueError("its metadata is not a JSON object")
-    meta = {"state_keys": {}, "shared_tables": False, **meta}
-    expected = {
-        "shared_tables": bool,
-        "class": str,
-        "hyperparameters": dict,
-        "signature": dict,
-        "num_timesteps": int,
-        "streams": list,
-        "predict_streams": list,
-        "logger": list,
-        "state_keys": dict,
-    }
-    for name, kind in expected.items():
-        if name not in meta:
-            raise ValueError(f"its metadata lacks {name}")
-        if not isinstance(meta[name], kind) or (isinstance(meta[name], bool) and kind is not bool):
-            raise ValueError(f"its metadata's {name} is not a JSON {kind.__name__}")
-    if not 0 <= meta["num_timesteps"] <= MAX_COUNT:
-        raise ValueError(f"its metadata's num_timesteps is {meta['num_timesteps']}")
-    scalar = int | float | str | bool | None
-    for i, row in enumerate(meta["logger"]):
-        if not isinstance(row, dict) or not all(isinstance(v, scalar) for v in row.values()):
-            raise ValueError(f"its metadata's logger row {i} is not an object of numbers")
-    return meta
-
-
-def _write_npy(archive: zipfile.ZipFile, name: str, array: Any) -> None:
-    """`array` as member ``name.npy`` of `archive` (what `np.savez` writes), streamed: a lazy
-    table (`cql_agents.fast.state.BlockTable`) block of rows by block of rows."""
-    dtype, shape = np.dtype(array.dtype), tuple(array.shape)
-    with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
-        header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False}
-        np.lib.format.write_array_header_2_0(member, {**header, "shape": shape})
-        blocks = array.blocks() if hasattr(array, "blocks") else [np.asarray(array)]
-        for block in blocks:
-            member.write(np.ascontiguousarray(block, dtype=dtype).tobytes())
-
-
-def _set_stream(stream: UniformStream, state: Any, name: str) -> None:
-    """`stream.set_state(state)` for a saved `state`, checked: its unread draws in [0, 1) (an
-    index is ``int(u * n)``), at most a block, and a state of the stream's bit generator."""
-    rest = state.get("rest") if isinstance(state, dict) else None
-    if not isinstance(rest, list) or len(rest) > BLOCK:
-        raise ValueError(f"{name} has no list of at most {BLOCK} unread draws")
-    for u in rest:
-        if not isinstance(u, float) or not 0.0 <= u < 1.0:
-            raise ValueError(f"{name} holds the draw {u!r}, not a float in [0, 1)")
-    try:
-        stream.set_state(state)
-    except (TypeError, ValueError, KeyError) as error:
-        raise ValueError(
-            f"{name} is not a state of {type(stream.rng.bit_generator).__name__}: {error!r}"
-        ) from None
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    raise TypeError(f"cannot save {type(value).__name__}")
 
 
 # ---------------------------------------------------------------------- the algorithms

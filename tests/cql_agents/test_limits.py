@@ -13,7 +13,7 @@ import pytest
 from drift import Drift, quiet
 
 from cql_agents import ALGORITHMS, CQL, CentralQ, IndependentQ
-from cql_agents.team import default_table_budget
+from cql_agents.table_budget import default_table_budget
 from topo_nav_env import grid_v0
 
 

@@ -602,7 +602,7 @@ class CompiledTables:
         distinct = 1 if shared else num_robots
         if team.adapter.sparse:
             record = _record_bytes(algo, distinct, num_robots, int(width.max()), m, counts)
-            capacity = team.table_rows_within_budget(capacity, held + 3, record)
+            capacity = team.budget.rows_within(capacity, held + 3, record, team.buffer_bytes())
         q, n_sa, n_s, hist = state_records(capacity, distinct, int(width.max()), m, counts, history)
         # DistributedQ's policy (-1: none yet); a stub for the others, which never read it
         policy_rows = capacity if algo == loop.DISTRIBUTED_Q else 1
@@ -1023,10 +1023,7 @@ def learn_compiled(
     env = team.env  # the world, or the belief wrapper around it
     algo = _algorithm(team)
     optimal = team.optimal_mask()  # indexed by the true joint state, as the kernel's ``s``
-    if team.training.needs_reset:
-        team.training.observations, team.training.infos = env.reset(seed=team.env_seed)
-        team.training.needs_reset = False
-        team.training.episode_return, team.training.episodes, team.training.cumulative = 0.0, 0, 0.0
+    team.begin_learning()
     if not env.agents:
         raise ValueError("the env's episode is over: it needs reset() before learning continues")
     if any(
