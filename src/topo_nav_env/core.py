@@ -15,8 +15,15 @@ hierarchically: robot 0's outcome from ``u``, then ``u`` rescaled within that ou
 for robot 1, and so on. Rounding can make the two disagree only where ``u`` lies within
 `TeamDynamics.margin` (1e-10 for the built-in motions) of the chosen interval's ends; there the
 joint row, computed with the model's own arithmetic (`TeamDynamics.joint_outcomes`), decides. So
-every stepper gives the same trajectory for one seed. Games of at most `MEMO_ROWS` joint rows
-keep each joint row, once computed, as a flat tuple (the same rule; faster for two robots).
+every stepper gives the same trajectory for one seed. Joint rows of more than
+`JOINT_ROW_OUTCOMES` outcomes (over 16 robots of two outcomes each) are never enumerated: there
+the margin is 0 and the hierarchical pick alone decides (so do the compiled learners, which read
+the margin). A draw holds 53 bits, which a big team's pick can use up; so where moreover the
+joint states exceed int64 (no model or compiled learner exists: fleets), a robot whose pick has
+narrowed the draw's interval below `FRESH_BELOW` goes on with the next draw (the robots move
+independently: the law is the same), and such a step reads more than one draw. Games of at most
+`MEMO_ROWS` joint rows keep each joint row, once computed, as a flat tuple (the same rule;
+faster for two robots).
 
 The joint state index (``joint_state``, ``get_sim_state()["state"]``) ravels the poses with
 robot 0 most significant, as the model does; it is a Python int, which for many robots on big
@@ -35,6 +42,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from itertools import accumulate, combinations
+from operator import eq
 from typing import Any
 
 import gymnasium
@@ -65,6 +73,10 @@ _INT_TYPES = frozenset(
 )
 UNIFORM_BLOCK = 1024  # uniforms drawn from np_random per refill of the step buffer
 MEMO_ROWS = 1 << 20  # joint (state, joint action) rows up to which whole joint rows are kept
+JOINT_ROW_OUTCOMES = 1 << 16  # joint row width up to which the joint row settles rounding
+FRESH_BELOW = 2.0**-26  # fleets: a robot's pick takes a fresh draw below this resolution
+INT64_MAX = 2**63 - 1  # (joint states beyond it: no exact model, no compiled learner)
+PAIR_CHECK_ROBOTS = 8  # teams up to which the swap check tries every pair (faster for few)
 # identical worlds share one model while some env holds it; the most recent models stay alive
 # after their envs are gone as long as together they take at most _RECENT_MODEL_BYTES
 _MODEL_CACHE: weakref.WeakValueDictionary[tuple, TabularModel] = weakref.WeakValueDictionary()
@@ -232,8 +244,7 @@ class TeamDynamics:
         self.num_joint_actions = motion.num_actions**n
         self.pose_node: list[int] = motion.pose_node.tolist()
         # per pose and action: the probabilities and next poses of the outcomes of positive
-        # probability, in the table's order; and per robot the same with each next pose's share
-        # of the joint state index
+        # probability, in the table's order
         self.positive = [
             [
                 ([p for p in probs if p > 0], [t for t, p in zip(nxt, probs, strict=True) if p > 0])
@@ -243,21 +254,27 @@ class TeamDynamics:
                 motion.prob.tolist(), motion.next_pose.tolist(), strict=True
             )
         ]
-        self._shares = [
-            [[(probs, [t * stride for t in nxt]) for probs, nxt in rows] for rows in self.positive]
-            for stride in self.strides
-        ]
         self.goals = list(world.goal_nodes)
         self.start_state = encode_index(world.start_poses, self.pose_counts)
         self.rules = rules
-        self.pairs = list(combinations(range(n), 2)) if rules.swap_collision else None
+        self.swap = rules.swap_collision
+        # few robots: the swap check tries every pair; more: one pass over the robots
+        self.pairs = list(combinations(range(n), 2)) if n <= PAIR_CHECK_ROBOTS else None
         self.code_rewards = list(rules.code_rewards)
         self.observer = observer
         # where rounding may separate the hierarchical pick from the joint row's: the robots'
-        # rows sum to 1 only within their error, and the joint running sum rounds per addition
+        # rows sum to 1 only within their error, and the joint running sum rounds per addition;
+        # rows wider than JOINT_ROW_OUTCOMES are never enumerated (margin 0: the pick decides)
         row_error = float(np.abs(motion.prob.sum(axis=-1) - 1.0).max())
         joint_width = motion.next_pose.shape[2] ** n
-        self.margin = 1e-10 + 2 * n * row_error + 4 * joint_width * float(np.finfo(float).eps)
+        self.margin = (
+            1e-10 + 2 * n * row_error + 4 * joint_width * float(np.finfo(float).eps)
+            if joint_width <= JOINT_ROW_OUTCOMES
+            else 0.0
+        )
+        # where no joint row and no other stepper exists, a pick that has spent the bits of its
+        # draw goes on with the next one (robots move independently: the law is the same)
+        self.fresh_below = FRESH_BELOW if self.margin == 0 and self.num_states > INT64_MAX else 0.0
         small = self.num_states * self.num_joint_actions <= MEMO_ROWS
         self.memo: list[tuple | None] | None = (
             [None] * (self.num_states * self.num_joint_actions) if small else None
@@ -266,7 +283,16 @@ class TeamDynamics:
             [None] * self.num_states if small else None
         )
         self._floats: dict[float, float] = {}
-        self._outcomes: dict[int, tuple] = {}  # by 2 * next state + swapped
+        self._outcomes: dict[int, tuple] = {}  # by 2 * next state + collision
+
+    @cached_property
+    def _shares(self) -> list[list[list[tuple[list[float], list[int]]]]]:
+        """Per robot, pose and action: ``positive`` with each next pose's share of the joint
+        state index (the factors of `joint_outcomes`)."""
+        return [
+            [[(probs, [t * stride for t in nxt]) for probs, nxt in rows] for rows in self.positive]
+            for stride in self.strides
+        ]
 
     @cached_property
     def robot_rows(self) -> list[dict[int, tuple[tuple[float, ...], tuple]]]:
@@ -284,6 +310,13 @@ class TeamDynamics:
                 row[action] = (tuple(cdf), tuple(outcomes + outcomes[-1:]))
             rows.append(row)
         return rows
+
+    def encode(self, poses: Sequence[int]) -> int:
+        """The joint state of per-robot `poses` (not checked: see `encode_index`)."""
+        state, size = 0, self.num_poses
+        for pose in poses:
+            state = state * size + pose
+        return state
 
     def decode(self, state: int) -> list[int]:
         """Per-robot poses of joint state `state` (not checked: see `decode_index`)."""
@@ -303,14 +336,24 @@ class TeamDynamics:
             obs = cache[state] = self.observer.of_poses(self.decode(state))
         return obs
 
-    def swapped(self, here: list[int], nodes: list[int]) -> bool:
-        """Whether two robots crossed one edge in opposite directions, from `here` to `nodes`."""
-        assert self.pairs is not None  # swap collisions count
-        for i, j in self.pairs:  # (a plain loop, the rarest test first: 2x any() on the hot path)
-            start = here[i]
-            if start == nodes[j] and start != nodes[i] and here[j] == nodes[i]:
-                return True
-        return False
+    def collided(self, here: Sequence[int], nodes: Sequence[int]) -> bool:
+        """Whether robots moving from the nodes `here` to `nodes` collide: two end on one node
+        or, with ``swap``, two trade nodes along one edge (each ends where the other started,
+        neither stayed)."""
+        if len(set(nodes)) < len(nodes):
+            return True
+        if not self.swap:
+            return False
+        if self.pairs is not None:  # (a plain loop, the rarest test first)
+            for i, j in self.pairs:
+                start = here[i]
+                if start == nodes[j] and start != nodes[i] and here[j] == nodes[i]:
+                    return True
+            return False
+        # the ends are distinct, so the robot ending on robot i's start (if any) is unique: it
+        # started on i's end when it is i (i stayed) or when the two traded nodes
+        started = dict(zip(nodes, here, strict=True))
+        return sum(map(eq, map(started.get, here), nodes)) > sum(map(eq, here, nodes))
 
     def nodes_of(self, state: int) -> list[int]:
         return [self.pose_node[p] for p in self.decode(state)]
@@ -322,16 +365,18 @@ class TeamDynamics:
         """A terminal state is absorbing: it stays, reward 0, no collision, terminated."""
         return (state, 0.0, False, True, self.observation(state))
 
-    def outcome(self, here: list[int], state: int, poses: list[int], nodes: list[int]) -> tuple:
+    def outcome(
+        self, here: list[int], state: int | None, poses: list[int], nodes: list[int]
+    ) -> tuple:
         """``(next_state, reward, collision, terminated, observation)`` of the robots moving from
-        the nodes `here` to joint state `state`: `poses` at `nodes`."""
-        collision = len(set(nodes)) < len(nodes)
-        if self.pairs is not None and not collision:
-            collision = self.swapped(here, nodes)
+        the nodes `here` to joint state `state` (None: left to `encode`): `poses` at `nodes`."""
+        collision = self.collided(here, nodes)
         goal = nodes == self.goals
         reward = self.code_rewards[collision + 2 * goal]
-        cache = self._observations
-        obs = self.observer.of_poses(poses) if cache is None else self.observation(state)
+        if self._observations is None:
+            obs = self.observer.of_poses(poses)
+        else:  # (memo rows: their states are given)
+            obs = self.observation(self.encode(poses) if state is None else state)
         return (state, reward, collision, goal, obs)
 
     def joint_outcomes(
@@ -378,11 +423,11 @@ class TeamDynamics:
                 joint_action, action = divmod(joint_action, self.num_actions)
                 actions.append(action)
             cdf, states = self.joint_outcomes(poses, actions[::-1])
-            # an outcome is its next state and, with swap collisions, whether they swapped
-            if self.pairs is None:
-                keys = [2 * s for s in states]
+            # an outcome is its next state and, with swap collisions, whether they collided
+            if self.swap:
+                keys = [2 * s + self.collided(here, self.nodes_of(s)) for s in states]
             else:
-                keys = [2 * s + self.swapped(here, self.nodes_of(s)) for s in states]
+                keys = [2 * s for s in states]
             outcomes = list(map(self._outcomes.get, keys))
             while None in outcomes:  # outcomes first met: made once, shared by every row
                 i = outcomes.index(None)
@@ -433,6 +478,7 @@ class TeamNavEnv(ParallelEnv):
     what every stepper reads); a world with another rule of that form overrides `_team_rules`.
     """
 
+    _index: int | None  # the joint state (`_state`), None until read after a per-robot step
     metadata: dict[str, Any] = {
         "name": "topo_nav_base",
         "render_modes": ["human", "ansi", "rgb_array"],
@@ -587,6 +633,19 @@ class TeamNavEnv(ParallelEnv):
         self._next_uniform = i + 1
         return self._uniforms[i]
 
+    @property
+    def _state(self) -> int:
+        """The joint state index; after a per-robot step, encoded from the poses when read (the
+        hot path reads and writes ``_index``, None until then, directly)."""
+        state = self._index
+        if state is None:
+            state = self._index = self._dynamics.encode(self._poses)
+        return state
+
+    @_state.setter
+    def _state(self, state: int) -> None:
+        self._index = state
+
     def _set_state(self, state: int) -> None:
         """Put the robots in joint state `state` (the factored stepper also keeps its poses)."""
         self._state = state
@@ -670,7 +729,7 @@ class TeamNavEnv(ParallelEnv):
             self._next_uniform = 0
         memo = self._memo
         if memo is not None:  # small games: the joint row, kept once computed
-            key = self._state * self._num_joint_actions
+            key = self._index * self._num_joint_actions  # (an int: memo steps keep it)
             try:
                 for agent, table in self._action_tables:
                     a = actions[agent]
@@ -689,8 +748,9 @@ class TeamNavEnv(ParallelEnv):
         else:  # each robot's outcome from its own row (see the module docstring)
             rows, dynamics = self._robot_rows, self._dynamics
             assert rows is not None  # the factored stepper's tables
-            u = v = self._uniforms[i]
-            scale, state, size, poses, nodes = 1.0, 0, dynamics.num_poses, [], []
+            uniforms, fresh_below = self._uniforms, dynamics.fresh_below
+            u = v = uniforms[i]
+            scale, poses, nodes, j = 1.0, [], [], i
             try:
                 for agent, pose in zip(self.possible_agents, self._poses, strict=True):
                     a = actions[agent]
@@ -700,13 +760,18 @@ class TeamNavEnv(ParallelEnv):
                     target, node, low, width = outcomes[bisect_right(cdf, v)]
                     v = (v - low) / width
                     scale *= width
-                    state = state * size + target
                     poses.append(target)
                     nodes.append(node)
+                    if scale < fresh_below:  # (fleets only, see `TeamDynamics.fresh_below`)
+                        j += 1
+                        if j == len(uniforms):  # (extended: a refused step reads them again)
+                            uniforms.extend(self.np_random.random(UNIFORM_BLOCK).tolist())
+                        v, scale = uniforms[j], 1.0
             except (KeyError, TypeError):
                 return self.step(self._checked_actions(actions))
             if len(actions) != len(poses):
                 return self.step(self._checked_actions(actions))
+            i = j  # the last draw read
             here, margin = self._nodes, dynamics.margin
             if here == dynamics.goals:  # terminal: only set_sim_state leaves agents there
                 outcome = dynamics.terminal_outcome(self._state)
@@ -715,12 +780,11 @@ class TeamNavEnv(ParallelEnv):
                     acts = [int(actions[agent]) for agent in self.possible_agents]
                     poses = dynamics.exact_poses(self._poses, acts, u)
                     nodes = [dynamics.pose_node[p] for p in poses]
-                    state = encode_index(poses, dynamics.pose_counts)
                 self._poses, self._nodes = poses, nodes
-                outcome = dynamics.outcome(here, state, poses, nodes)
+                outcome = dynamics.outcome(here, None, poses, nodes)  # (its state encoded if read)
             state, reward, collision, terminated, obs = outcome
         self._next_uniform = i + 1
-        self._state = state
+        self._index = state
         self.last_collision = collision
         self._cycles += 1
         truncated = not terminated and self._cycles >= self.max_cycles

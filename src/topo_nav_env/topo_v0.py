@@ -46,7 +46,7 @@ from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.maze_v0 import lettered_goals, start_poses
 from topo_nav_env.motion import MOTIONS
 
-MAX_ROBOTS = 8  # the factored `TabularModel.expected_next` contracts at most 8 robots
+MAX_ROBOTS = 64  # the largest team tested (worlds step from the per-robot tables: O(N) a step)
 RING = {k: [(k + 1) % 8] for k in range(8)}
 RING_MAX_ROBOTS = 4
 

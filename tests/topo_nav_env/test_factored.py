@@ -8,11 +8,12 @@ import math
 import pickle
 import time
 import tracemalloc
+from itertools import combinations
 
 import numpy as np
 import pytest
 
-from topo_nav_env import core, grid_v0, maze_v0, topo_v0
+from topo_nav_env import core, grid_v0, maze_v0, topo_v0, warehouse_v0
 from topo_nav_env.core import TeamNavEnv, World
 from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.motion import MotionModel, compass
@@ -179,17 +180,23 @@ def test_the_model_is_built_on_first_read_only():
     assert "model" not in vars(twin) and twin.model is model  # from the cache
 
 
+def random_steps(env, count: int) -> None:
+    """`count` steps of seeded random compass moves after ``reset(seed=0)``, resetting at the
+    ends of episodes."""
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(count):
+        env.step({a: int(rng.integers(4)) for a in env.agents})
+        if not env.agents:
+            env.reset()
+
+
 def test_a_model_beyond_its_budget_does_not_stop_the_env():
     env = topo_v0.parallel_env(
         world_map="A......d\n.#.##.#.\nB......c\n.#.##.#.\nC......b\n.#.##.#.\nD......a",
         model_budget_bytes=2**30,
     )
-    env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    for _ in range(1000):
-        env.step({a: int(rng.integers(4)) for a in env.agents})
-        if not env.agents:
-            env.reset()
+    random_steps(env, 1000)
     with pytest.raises(MemoryError, match="needs about"):
         _ = env.model
 
@@ -233,28 +240,123 @@ EIGHT_ROBOTS = {
     "goals": [200, 250, 300, 350, 0, 50, 100, 150],
     "max_cycles": 1000,
 }
+BEYOND_INT64 = {  # each world and poses to reset to
+    "8-robots-400-ring": (
+        lambda: topo_v0.parallel_env(**EIGHT_ROBOTS),
+        [351, 1, 51, 101, 151, 201, 251, 301],
+    ),
+    "64-robots-warehouse": (
+        lambda: warehouse_v0.parallel_env(num_robots=64, aisles=32, max_cycles=1000),
+        list(range(10, 74)),
+    ),
+}
 
 
-def test_joint_states_beyond_int64_are_exact_python_ints():
-    env = topo_v0.parallel_env(**EIGHT_ROBOTS)
-    assert env.joint_counts().num_states == 400**8 > 2**63
+def joint_index(poses, num_poses: int) -> int:
+    return sum(int(p) * num_poses ** (len(poses) - 1 - k) for k, p in enumerate(poses))
+
+
+@pytest.mark.parametrize("world", list(BEYOND_INT64))
+def test_joint_states_beyond_int64_are_exact_python_ints(world):
+    make, poses = BEYOND_INT64[world]
+    env = make()
+    counts = env.joint_counts()
+    num_poses, num_actions = counts.pose_counts[0], counts.action_counts[0]
+    assert counts.num_states == num_poses ** len(env.possible_agents) > 2**63
     obs, _ = env.reset(seed=0)
     rng = np.random.default_rng(0)
     for _ in range(200):
-        obs, *_ = env.step({a: int(rng.integers(3)) for a in env.agents})
+        obs, *_ = env.step({a: int(rng.integers(num_actions)) for a in env.agents})
     state = env.joint_state
-    assert type(state) is int and state == sum(
-        int(p) * 400 ** (7 - k) for k, p in enumerate(obs["robot_0"])
-    )
+    assert type(state) is int and state == joint_index(obs["robot_0"], num_poses)
+    assert env.get_sim_state()["state"] == state
     np.testing.assert_array_equal(env.observation_of(state), obs["robot_0"])
-    twin = topo_v0.parallel_env(**EIGHT_ROBOTS)
+    np.testing.assert_array_equal(env.state(), obs["robot_0"])
+    twin = make()
     twin.set_sim_state(env.get_sim_state())
     twin.np_random.bit_generator.state = env.np_random.bit_generator.state
     for _ in range(50):
-        actions = {a: int(rng.integers(3)) for a in env.agents}
+        actions = {a: int(rng.integers(num_actions)) for a in env.agents}
         assert twin.step(actions)[1] == env.step(actions)[1]
         assert twin.joint_state == env.joint_state
-    poses = [351, 1, 51, 101, 151, 201, 251, 301]
     env.reset(options={"state": poses})
-    assert env.joint_state == sum(p * 400 ** (7 - k) for k, p in enumerate(poses))
+    assert env.joint_state == joint_index(poses, num_poses)
     assert math.log2(env.joint_state) > 63
+
+
+def pairwise_collision(here: list[int], nodes: list[int]) -> bool:
+    """The rule by its definition: two robots end on one node, or two trade nodes."""
+    return len(set(nodes)) < len(nodes) or any(
+        here[i] == nodes[j] and here[j] == nodes[i] and here[i] != nodes[i]
+        for i, j in combinations(range(len(here)), 2)
+    )
+
+
+@pytest.mark.parametrize("num_robots", [4, 9, 16, 64])
+def test_collisions_of_every_team_size_follow_the_pairwise_rule(num_robots):
+    # few robots try every pair, more take one pass over the robots: both are the rule
+    dynamics = warehouse_v0.parallel_env(num_robots=num_robots, aisles=32).unwrapped.dynamics
+    assert (dynamics.pairs is None) == (num_robots > core.PAIR_CHECK_ROBOTS)
+    rng = np.random.default_rng(num_robots)
+    kinds = {"shared": 0, "traded": 0, "none": 0}
+    for _ in range(3000):
+        # half the robots move to nodes no robot was on, then two may share a start, end on
+        # one node or trade nodes
+        spots = rng.permutation(4 * num_robots).tolist()
+        here, fresh = spots[:num_robots], spots[num_robots : 2 * num_robots]
+        nodes = [t if rng.random() < 0.5 else h for h, t in zip(here, fresh, strict=True)]
+        i, j = rng.choice(num_robots, 2, replace=False).tolist()
+        if rng.random() < 0.2:
+            here[i] = here[j]
+        change = rng.integers(3)
+        if change == 1:
+            nodes[i] = nodes[j]
+        elif change == 2:
+            nodes[i], nodes[j] = here[j], here[i]
+        expected = pairwise_collision(here, nodes)
+        assert dynamics.collided(here, nodes) == expected, (here, nodes)
+        shared = len(set(nodes)) < len(nodes)
+        kinds["shared" if shared else "traded" if expected else "none"] += 1
+    assert min(kinds.values()) > 100, kinds
+
+
+def test_joint_rows_too_wide_to_enumerate_are_never_built(monkeypatch):
+    # up to JOINT_ROW_OUTCOMES outcomes (16 robots of two) the joint row settles rounding at
+    # the intervals' ends; beyond, the robots' rows alone decide, and a fleet steps at once
+    assert warehouse_v0.parallel_env(num_robots=16, aisles=8).unwrapped.dynamics.margin > 0
+    assert warehouse_v0.parallel_env(num_robots=8).unwrapped.dynamics.fresh_below == 0
+    fleet = warehouse_v0.parallel_env(num_robots=17, aisles=9).unwrapped.dynamics
+    assert fleet.margin == 0 and fleet.fresh_below == core.FRESH_BELOW
+
+    def refuse(*args):
+        raise AssertionError("a joint row was enumerated")
+
+    monkeypatch.setattr(core.TeamDynamics, "joint_outcomes", refuse)
+    random_steps(warehouse_v0.parallel_env(num_robots=32, aisles=16), 2000)
+
+
+@pytest.mark.parametrize("num_robots", [16, 64])
+def test_a_fleets_moves_succeed_at_their_rate_when_one_draw_cannot_hold_them(num_robots):
+    # every robot moves east, then west, ...: each step spends some 0.47 bits a robot of its
+    # draw, which 64 robots use up (53 bits): a fleet's pick then goes on with the next draw
+    env = warehouse_v0.parallel_env(num_robots=num_robots, aisles=32, max_cycles=1000)
+    env.reset(seed=0)
+    unread = np.random.default_rng(0).random(20_000).tolist()
+    env.set_sim_state({**env.get_sim_state(), "uniforms": unread})
+    rows = env.unwrapped.dynamics.robot_rows
+    steps, moves, successes = 400, 0, 0
+    for t in range(steps):
+        before = env.state().tolist()
+        actions = {a: 2 + (t + k) % 2 for k, a in enumerate(env.agents)}  # E, W in turn
+        env.step(actions)
+        after = env.state().tolist()
+        for k in range(num_robots // 2, num_robots):  # the later robots of each pick
+            if len(rows[before[k]][actions[f"robot_{k}"]][0]) == 2:  # a move, not a wall
+                moves += 1
+                successes += after[k] != before[k]
+    read = len(unread) - len(env.get_sim_state()["uniforms"])
+    if num_robots == 16:  # the joint row's rule: one draw a step
+        assert read == steps
+    else:
+        assert steps < read < 2 * steps
+    assert abs(successes / moves - 0.9) < 4 * math.sqrt(0.9 * 0.1 / moves), (successes, moves)
