@@ -1,6 +1,6 @@
 """# Warehouse
 
-Two to eight robots in a shelf-and-aisle warehouse. Single-width aisles run east-west between the
+Two to 64 robots in a shelf-and-aisle warehouse. Single-width aisles run east-west between the
 shelf rows; a cross aisle two cells wide runs north-south through the middle of them. The west end
 of every aisle is a pick station, the east end a storage bay. Robots work in pairs, one pair per
 aisle: one robot takes goods from its pick station to the storage bay of its aisle while the other
@@ -20,20 +20,27 @@ does without communicating, while the other pairs use the same cross aisle.
 ##########
 ```
 
-The digits are the start cells (for N robots, robots 0..N-1 take part; the map is the same for
-every N). With an odd N the last robot has no partner, so the last three form a chain instead:
-robot_{N-2} carries on to the pick station of the next aisle, where robot_{N-1} starts, and
-robot_{N-1} goes to that aisle's storage bay. For N = 3: robot_0 (1, 1) -> (1, 8), robot_1
-(1, 8) -> (3, 1), robot_2 (3, 1) -> (3, 8); robot_1 meets robot_0 head-on in aisle 0 and robot_2
-in aisle 1. `routes(num_robots)` gives the starts and goals, `layout()` the map text.
+The digits are the start cells (for N robots, robots 0..N-1 take part; the default map is the
+same for every N up to 8). With an odd N the last robot has no partner, so the last three form a
+chain instead: robot_{N-2} carries on to the pick station of the next aisle, where robot_{N-1}
+starts, and robot_{N-1} goes to that aisle's storage bay. For N = 3: robot_0 (1, 1) -> (1, 8),
+robot_1 (1, 8) -> (3, 1), robot_2 (3, 1) -> (3, 8); robot_1 meets robot_0 head-on in aisle 0 and
+robot_2 in aisle 1. `routes(num_robots, aisles)` gives the starts and goals, `layout(aisles)` the
+map text.
+
+Fleets take more aisles, at most two robots an aisle: ``parallel_env(num_robots=N,
+aisles=N // 2)`` (``(N + 1) // 2`` for an odd N) for up to 64 robots, each pair in its own aisle
+as above (robot_2k and robot_2k+1 in row 2k + 1) and all sharing the one cross aisle. With 32
+robots on 16 aisles: 158 cells, 158^32 joint states (a Python int, beyond int64: see
+`topo_nav_env.core`); the env steps from the per-robot motion rows, at a cost that grows as N.
 
 | | |
 |---|---|
 | Import | `from topo_nav_env import warehouse_v0` / `pettingzoo.make("parallel", "topo_nav/warehouse-v0")` |
-| Agents | `robot_0` ... `robot_{N-1}`, N = `num_robots` (2 to 8, default 2) |
+| Agents | `robot_0` ... `robot_{N-1}`, N = `num_robots` (2 to 64, at most two per aisle; default 2) |
 | Actions | `Discrete(4)`: N, S, E, W |
-| Observations | `MultiDiscrete([38] * N)` on the default map: every robot's cell (row-major order of the free cells, top row first) |
-| Joint states / actions | 38^N / 4^N on the default map: 1,444 / 16 for N = 2, 54,872 / 64 for N = 3, 2,085,136 / 256 for N = 4 |
+| Observations | `MultiDiscrete([cells] * N)`, 38 cells on the default map: every robot's cell (row-major order of the free cells, top row first) |
+| Joint states / actions | cells^N / 4^N; on the default map 1,444 / 16 for N = 2, 54,872 / 64 for N = 3, 2,085,136 / 256 for N = 4 |
 
 ## Dynamics
 As in `grid_v0`: a move succeeds with probability `success_prob` (0.9) and otherwise leaves the
@@ -47,7 +54,7 @@ two robots in a single-width aisle must not pass through each other. Truncation 
 (200) steps.
 
 ## Arguments
-- `num_robots` (2): 2 to 8, at most two per aisle;
+- `num_robots` (2): 2 to 64, at most two per aisle (``aisles >= ceil(num_robots / 2)``);
 - `aisles` (4, at least 2) and `aisle_length` (3: cells of each aisle on either side of the cross
   aisle) shape the map: `aisles * (2 * aisle_length + 2) + 2 * (aisles - 1)` free cells;
 - `success_prob` (0.9);
@@ -93,7 +100,8 @@ def routes(
 ) -> tuple[tuple[Cell, ...], tuple[Cell, ...]]:
     """The default start and goal cells ``(row, col)`` of each robot (see the module docstring)."""
     aisles, aisle_length = _checked_shape(aisles, aisle_length)
-    num_robots = check_num_robots(num_robots, 2 * aisles, f"two per aisle of {aisles} aisles")
+    why = f"two per aisle of {aisles} aisles: give aisles >= ceil(num_robots / 2)"
+    num_robots = check_num_robots(num_robots, 2 * aisles, why)
 
     def station(aisle: int) -> Cell:
         return (2 * aisle + 1, 1)

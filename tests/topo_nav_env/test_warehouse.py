@@ -13,6 +13,7 @@ from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, render
 
 import topo_nav_env
 from topo_nav_env import warehouse_v0
+from topo_nav_env.maps import TopologicalMap
 
 # 3 robots on the default map build a 2 GB dense joint model today; a two-aisle warehouse
 # (14 cells, 2,744 joint states) exercises the same code with 3 robots
@@ -20,6 +21,8 @@ WORLDS = {
     "2-robots": {},
     "3-robots": {"num_robots": 3, "aisles": 2, "aisle_length": 2},
 }
+# fleets: a pair per aisle, joint states far beyond int64, stepped from the per-robot rows
+FLEETS = {f"{n}-robots": {"num_robots": n, "aisles": n // 2} for n in (16, 32, 64)}
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore:Observation space for each agent probably:UserWarning"),
@@ -43,6 +46,15 @@ def test_pettingzoo_api_tests(kwargs):
     api_test(module.env(), num_cycles=300)
     max_cycles_test(module)
     state_test(module.env(), module.parallel_env())
+
+
+@pytest.mark.parametrize("kwargs", FLEETS.values(), ids=FLEETS.keys())
+def test_fleets_pass_the_parallel_api_test(kwargs):
+    env = warehouse_v0.parallel_env(**kwargs)
+    parallel_api_test(env, num_cycles=100)
+    n = kwargs["num_robots"]
+    assert env.observation_space("robot_0").nvec.tolist() == [env.world.map.num_nodes] * n
+    assert "model" not in vars(env)
 
 
 def test_render(capsys):
@@ -77,6 +89,21 @@ def test_docstring_picture_is_the_default_map():
     }
     assert "\n".join(re.sub(r"\d", ".", row) for row in rows) == warehouse_v0.layout()
     assert tuple(starts[k] for k in range(8)) == warehouse_v0.routes(8)[0]
+
+
+def test_fleet_routes_extend_the_default_ones():
+    # more aisles below the default four: the first eight robots keep their routes and every
+    # further pair takes the next aisle, robot_2k at its pick station and robot_2k+1 at its bay
+    starts, goals = warehouse_v0.routes(64, aisles=32)
+    assert (starts[:8], goals[:8]) == warehouse_v0.routes(8)
+    for n in range(2, 9):
+        assert warehouse_v0.routes(n, aisles=n // 2 + 4) == warehouse_v0.routes(n)
+    for k in range(32):
+        station, bay = (2 * k + 1, 1), (2 * k + 1, 8)
+        assert starts[2 * k : 2 * k + 2] == (station, bay)
+        assert goals[2 * k : 2 * k + 2] == (bay, station)
+    assert warehouse_v0.layout(32).splitlines()[:8] == warehouse_v0.layout().splitlines()[:8]
+    assert TopologicalMap.from_ascii(warehouse_v0.layout(32)).num_nodes == 32 * 8 + 2 * 31
 
 
 def test_shelves_single_width_aisles_and_a_two_wide_cross_aisle():
@@ -140,7 +167,7 @@ def episodes(env, seed: int, count: int) -> list:
     return out
 
 
-@pytest.mark.parametrize("kwargs", WORLDS.values(), ids=WORLDS.keys())
+@pytest.mark.parametrize("kwargs", [*WORLDS.values(), *FLEETS.values()], ids=[*WORLDS, *FLEETS])
 def test_seeded_full_episodes_are_reproducible(kwargs):
     first = warehouse_v0.parallel_env(max_cycles=60, **kwargs)
     second = warehouse_v0.parallel_env(max_cycles=60, **kwargs)
@@ -157,6 +184,12 @@ def test_seeded_full_episodes_are_reproducible(kwargs):
     [
         ({"num_robots": 1}, "num_robots must be between 2 and 8 .*got 1"),
         ({"num_robots": 9}, "num_robots must be between 2 and 8 .*got 9"),
+        (
+            {"num_robots": 16},
+            r"between 2 and 8 \(two per aisle of 4 aisles: give aisles >= ceil\(num_robots / 2",
+        ),
+        ({"num_robots": 33, "aisles": 16}, r"between 2 and 32 \(two per aisle of 16 aisles"),
+        ({"num_robots": 65, "aisles": 40}, r"between 2 and 64 \(the largest team .*got 65"),
         ({"num_robots": 5, "aisles": 2}, r"num_robots must be between 2 and 4 \(two per aisle"),
         ({"num_robots": 2.0}, "num_robots must be a positive integer, got 2.0"),
         ({"num_robots": "4"}, "num_robots must be a positive integer, got '4'"),

@@ -111,10 +111,12 @@ def test_topo_num_robots_checks_a_map_of_ones_own():
 
 
 # --------------------------------------------------------------------------- warehouse
-@pytest.mark.parametrize("num_robots", range(2, 9))
-def test_warehouse_every_robot_must_pass_another_head_on_in_an_aisle(num_robots):
-    starts, goals = warehouse_v0.routes(num_robots)
-    world = TopologicalMap.from_ascii(warehouse_v0.layout())
+@pytest.mark.parametrize(
+    ("num_robots", "aisles"), [*((n, 4) for n in range(2, 9)), (9, 5), (16, 8), (33, 17), (64, 32)]
+)
+def test_warehouse_every_robot_must_pass_another_head_on_in_an_aisle(num_robots, aisles):
+    starts, goals = warehouse_v0.routes(num_robots, aisles)
+    world = TopologicalMap.from_ascii(warehouse_v0.layout(aisles))
     assert len(set(starts)) == len(set(goals)) == num_robots
     assert all(c in (1, 8) for _, c in starts + goals)  # pick stations and storage bays
     paths = cells_paths(world, starts, goals)
