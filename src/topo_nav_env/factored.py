@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from topo_nav_env.model import check_budget, decode_index, encode_index
+from topo_nav_env.model import check_budget, count_text, decode_index, encode_index
 from topo_nav_env.motion import MotionModel
 from topo_nav_env.rules import TeamRules
 from topo_nav_env.solve import check_deterministic_policy, converged, fixed_point
@@ -118,8 +118,9 @@ class FactoredGame:
 
     def describe(self) -> str:
         return (
-            f"{self.num_robots} robots ({self.num_states:,} joint states x "
-            f"{self.num_joint_actions:,} joint actions) solved by factored value iteration"
+            f"{self.num_robots} robots ({count_text(self.num_states)} joint states x "
+            f"{count_text(self.num_joint_actions)} joint actions) solved by factored value "
+            "iteration"
         )
 
     # ------------------------------------------------------------------ per next state

@@ -87,7 +87,18 @@ def available_memory() -> int:
     return max(free, 0)
 
 
-def _gib(size: float) -> str:
+def count_text(count: int) -> str:
+    """`count` with thousands separators, or as ``1.4e160`` (truncated) from 10^15 on: exact for
+    Python ints of any size, where a float would overflow."""
+    if count < 10**15:
+        return f"{count:,}"
+    digits = str(count)
+    return f"{digits[0]}.{digits[1]}e{len(digits) - 1}"
+
+
+def _gib(size: int) -> str:
+    if size >= 2**60:  # (past an exbibyte GiB figures only get long)
+        return f"{count_text(size)} bytes"
     return f"{size / 2**30:,.1f} GiB" if size >= 2**27 else f"{size / 2**20:,.1f} MiB"
 
 
@@ -143,8 +154,9 @@ class JointCounts(_JointSizes):
 
     def describe(self) -> str:
         return (
-            f"{self.num_robots} robots ({self.num_states:,} joint states x "
-            f"{self.num_joint_actions:,} joint actions x {self.num_outcomes:,} outcomes)"
+            f"{self.num_robots} robots ({count_text(self.num_states)} joint states x "
+            f"{count_text(self.num_joint_actions)} joint actions x "
+            f"{count_text(self.num_outcomes)} outcomes)"
         )
 
 

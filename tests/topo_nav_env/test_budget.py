@@ -10,12 +10,19 @@ import weakref
 
 import pytest
 
-from topo_nav_env import core, grid_v0, maze_v0, topo_v0
+from topo_nav_env import core, grid_v0, maze_v0, topo_v0, warehouse_v0
+from topo_nav_env.factored import (
+    FactoredGame,
+    factored_bytes,
+    factored_value_iteration,
+    optimal_values,
+)
 from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.model import (
     ModelTooLargeError,
     available_memory,
     build_team_model,
+    count_text,
     joint_counts,
 )
 from topo_nav_env.motion import compass, graph
@@ -45,6 +52,7 @@ TOO_LARGE = {
     "2-robots-star-101": lambda **kw: topo_v0.parallel_env(
         world_map=STAR, starts=["leaf000", "leaf001"], goals=["leaf001", "leaf000"], **kw
     ),
+    "64-robots-warehouse": lambda **kw: warehouse_v0.parallel_env(num_robots=64, aisles=32, **kw),
 }
 
 
@@ -139,6 +147,37 @@ def test_build_team_model_takes_a_budget_too():
     motions = [graph(TopologicalMap.from_adjacency(RING))] * 5
     with pytest.raises(ModelTooLargeError, match=r"5 robots \(32,768 joint states"):
         build_team_model(motions, [0, 2, 4, 6, 1], [4, 6, 0, 2, 5], budget_bytes=GIB)
+
+
+def test_a_fleets_sizes_are_exact_and_both_exact_planners_refuse_it_with_the_estimate():
+    env = warehouse_v0.parallel_env(num_robots=64, aisles=32).unwrapped
+    counts = env.joint_counts()
+    assert env.world.map.num_nodes == 318
+    assert (counts.num_states, counts.num_joint_actions, counts.num_outcomes) == (
+        318**64,
+        4**64,
+        2**64,
+    )
+    rows = 318**64 * 4**64
+    needed = counts.model_bytes(swap_collision=True)
+    assert needed == rows * 2**64 * (42 + 2 * 64) + rows * 8  # a Python int: no overflow
+    describe = r"64 robots \(1\.4e160 joint states x 3\.4e38 joint actions x 1\.8e19 outcomes\)"
+    with pytest.raises(ModelTooLargeError, match=f"{describe} needs about 1\\.5e220 bytes"):
+        _ = env.model
+    assert count_text(needed) == "1.5e220" and env.model_within_budget() is None
+    estimate = count_text(factored_bytes(FactoredGame.of(env)))
+    for solve in (factored_value_iteration, optimal_values):
+        with pytest.raises(ModelTooLargeError) as info:
+            solve(env)
+        assert "64 robots (1.4e160 joint states x 3.4e38 joint actions) solved by factored" in (
+            str(info.value)
+        )
+        assert f"needs about {estimate} bytes, over its budget" in str(info.value)
+
+
+def test_counts_read_exactly_up_to_a_quadrillion_then_in_powers_of_ten():
+    assert count_text(999_999_999_999_999) == "999,999,999,999,999"
+    assert count_text(10**15) == "1.0e15" and count_text(318**64) == "1.4e160"
 
 
 # --------------------------------------------------------------------------- the model cache
