@@ -1,13 +1,15 @@
 """Frames of a team on a map: ANSI text and RGB arrays (numpy only).
 
-Text: ``#`` wall, ``.`` free, a robot is its digit, ``*`` marks robots sharing a node, and the goal
-of robot k is the letter ``a + k`` while no robot stands on it. Headings, when robots have them,
-follow on a legend line. Graph maps without grid cells list their nodes one per line; their RGB
+Text: ``#`` wall, ``.`` free, a robot is its digit (robots 10-35 the letters ``A``-``Z``, later
+ones ``@``), ``*`` marks robots sharing a node, and the goal of robot k is the letter ``a + k``
+(``+`` from robot 26 on) while no robot stands on it: one character a cell, whatever the team.
+Headings, when robots have them, follow on a legend line. Graph maps without grid cells list their nodes one per line; their RGB
 frame places nodes on a circle.
 """
 
 from __future__ import annotations
 
+import string
 from collections.abc import Sequence
 
 import numpy as np
@@ -21,6 +23,12 @@ _PALETTE = np.array(
     dtype=np.uint8,
 )
 _WALL, _FREE = np.uint8(40), np.uint8(235)
+ROBOT_MARKS = string.digits + string.ascii_uppercase
+GOAL_MARKS = string.ascii_lowercase
+
+
+def _mark(marks: str, k: int, beyond: str) -> str:
+    return marks[k] if k < len(marks) else beyond
 
 
 def _colour(robot: int) -> np.ndarray:
@@ -36,12 +44,12 @@ def ansi_frame(
     """The map as text with robots at `nodes` (one per robot) and their `goals`."""
     marks: dict[int, str] = {}
     for robot, goal in enumerate(goals):
-        marks[goal] = chr(ord("a") + robot)
+        marks[goal] = _mark(GOAL_MARKS, robot, "+")
     occupants: dict[int, list[int]] = {}
     for robot, node in enumerate(nodes):
         occupants.setdefault(node, []).append(robot)
     for node, robots in occupants.items():
-        marks[node] = str(robots[0]) if len(robots) == 1 else "*"
+        marks[node] = _mark(ROBOT_MARKS, robots[0], "@") if len(robots) == 1 else "*"
 
     if world.cells is None:
         lines = [

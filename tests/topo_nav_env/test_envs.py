@@ -11,7 +11,8 @@ import pytest
 from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, render_test, state_test
 
 import topo_nav_env
-from topo_nav_env import grid_v0, maze_v0, topo_v0
+from topo_nav_env import grid_v0, maze_v0, topo_v0, warehouse_v0
+from topo_nav_env.render import ansi_frame
 
 MODULES = [grid_v0, maze_v0, topo_v0]
 IDS = ["grid-v0", "maze-v0", "topo-v0"]
@@ -359,6 +360,19 @@ def test_ansi_shows_robots_as_digits_and_goals():
     assert env.render() == "b.a\n.*.\n...\n"  # '*' marks robots sharing a cell
     env.reset(options={"state": [0, 1]})
     assert env.render() == "01a\n...\n...\n"  # robot_0 stands on b (robot_1's goal)
+
+
+def test_ansi_keeps_one_character_a_cell_for_a_fleet():
+    env = warehouse_v0.parallel_env(num_robots=64, aisles=32, render_mode="ansi")
+    env.reset(seed=0)
+    lines = env.render().splitlines()
+    assert [len(line) for line in lines] == [10] * 65
+    assert lines[1] == "#0......1#" and lines[19] == "#I......J#"  # robots 18, 19
+    assert lines[21] == "#K......L#" and lines[31] == "#U......V#"  # 20, 21; 30, 31
+    assert lines[2 * 18 + 1] == "#@......@#"  # robots 36 and 37 and later ones
+    world = env.unwrapped.world
+    goals = ansi_frame(world.map, [], world.goal_nodes).splitlines()  # no robot on them
+    assert goals[1] == "#b......a#" and goals[25] == "#z......y#" and goals[27] == "#+......+#"
 
 
 def test_maze_ansi_and_headings():
