@@ -20,11 +20,15 @@ other processes hold the CPU). Measured:
    and the ratio to (1);
 8. in a fresh process: building a 4-robot world on a 100-node map (a 10 x 10 grid) and stepping it
    `Config.big_steps` times: wall time, and peak resident memory over the process's after its
-   imports.
+   imports;
+9. `ParallelEnv.step` with `FLEET_SIZES` robots on ``warehouse_v0(num_robots=N, aisles=N // 2)``
+   (joint states far beyond int64), timed with (1) and (7), each as many robot-steps as the
+   4-robot warehouse's loop: steps/s and the cost per robot-step over the 4-robot warehouse's.
 
 Targets (issue 2): (1) >= 400,000 steps/s and >= 1.4x (3); (2) >= 350,000 steps/s;
 (5) >= 5,000,000 joint steps/s; (6) < 5 s in total. Issue 17: (7) >= 150,000 steps/s and
->= 0.35x (1); (8) < 1 s and < 200 MB.
+>= 0.35x (1); (8) < 1 s and < 200 MB. Issue 23: (9) >= 20,000 steps/s with 32 robots, and a
+robot-step of 32 robots at most 1.5x the cost of one of 4 robots.
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ class Config:
     seed: int = 0
 
 
+FLEET_SIZES = (8, 16, 32)  # (9)
 config = Config()
 results: list[tuple[str, str, str]] = []
 
@@ -267,11 +272,18 @@ if importlib.util.find_spec("topo_nav_env.warehouse_v0") is not None:
     num_actions = int(world.action_space("robot_0").n)
     world_actions = draw_actions(num_actions, config.steps, config.seed, robots=4)
     loops["warehouse_v0"] = (step_loop(world, world_actions), config.steps)
+    for n in FLEET_SIZES:  # (9)
+        fleet = warehouse_v0.parallel_env(num_robots=n, aisles=n // 2)
+        fleet.reset(seed=config.seed)
+        fleet_steps = config.steps * 4 // n  # the 4-robot loop's robot-steps
+        fleet_actions = draw_actions(4, fleet_steps, config.seed, robots=n)
+        loops[f"fleet_{n}"] = (step_loop(fleet, fleet_actions), fleet_steps)
 rates = median_rates(loops)
 grid_rate, maze_rate, reference_rate = rates["grid"], rates["maze"], rates["reference"]
 floor_rate, warehouse_rate = rates["floor"], rates["warehouse"]
 assert "model" not in vars(warehouse.unwrapped)  # stepped without the joint model
 world_rates = {name: rates[name] for name in rates if name == "warehouse_v0"}
+fleet_rates = {n: rates[f"fleet_{n}"] for n in FLEET_SIZES if f"fleet_{n}" in rates}
 
 
 # ---------------------------------------------------------------- (8) 100 nodes, fresh process
@@ -374,6 +386,24 @@ results = [
             f"{rate / grid_rate:.3f}x grid 3x3",
         )
         for name, rate in world_rates.items()
+    ],
+    *[
+        row
+        for n, rate in fleet_rates.items()
+        for row in (
+            (
+                f"ParallelEnv.step, warehouse_v0, {n} robots, {n // 2} aisles",
+                per_second(rate),
+                per_second(cpu[f"fleet_{n}"]),
+                ">= 20,000 /s" if n == 32 else "",
+            ),
+            (
+                f"  cost per robot-step / 4 robots' ({1e6 / (n * rate):.2f} us)",
+                f"{4 * rates['warehouse_v0'] / (n * rate):.3f}x",
+                f"{4 * cpu['warehouse_v0'] / (n * cpu[f'fleet_{n}']):.3f}x",
+                "<= 1.5x" if n == 32 else "",
+            ),
+        )
     ],
     (
         f"{big['robots']} robots, {big['nodes']} nodes: build + {config.big_steps:,} steps",
