@@ -111,10 +111,12 @@ def test_topo_num_robots_checks_a_map_of_ones_own():
 
 
 # --------------------------------------------------------------------------- warehouse
-@pytest.mark.parametrize("num_robots", range(2, 9))
-def test_warehouse_every_robot_must_pass_another_head_on_in_an_aisle(num_robots):
-    starts, goals = warehouse_v0.routes(num_robots)
-    world = TopologicalMap.from_ascii(warehouse_v0.layout())
+@pytest.mark.parametrize(
+    ("num_robots", "aisles"), [*((n, 4) for n in range(2, 9)), (9, 5), (16, 8), (33, 17), (64, 32)]
+)
+def test_warehouse_every_robot_must_pass_another_head_on_in_an_aisle(num_robots, aisles):
+    starts, goals = warehouse_v0.routes(num_robots, aisles)
+    world = TopologicalMap.from_ascii(warehouse_v0.layout(aisles))
     assert len(set(starts)) == len(set(goals)) == num_robots
     assert all(c in (1, 8) for _, c in starts + goals)  # pick stations and storage bays
     paths = cells_paths(world, starts, goals)
@@ -136,11 +138,11 @@ def test_warehouse_every_robot_must_pass_another_head_on_in_an_aisle(num_robots)
             lambda: grid_v0.parallel_env(num_robots=4),
             r"between 2 and 3 \(one per cell of the bottom row",
         ),
-        (lambda: grid_v0.parallel_env(size=9, num_robots=9), "between 2 and 8 .*got 9"),
+        (lambda: grid_v0.parallel_env(size=65, num_robots=65), "between 2 and 64 .*got 65"),
         (lambda: grid_v0.parallel_env(num_robots=1), "num_robots must be between 2 and 3 .*got 1"),
         (lambda: grid_v0.parallel_env(num_robots=None), "num_robots must be a positive integer"),
         (lambda: topo_v0.parallel_env(num_robots=5), r"between 2 and 4 \(one robot in two places"),
-        (lambda: topo_v0.parallel_env(world_map="A.b\nB.a", num_robots=9), "between 2 and 8"),
+        (lambda: topo_v0.parallel_env(world_map="A.b\nB.a", num_robots=65), "between 2 and 64"),
         (lambda: warehouse_v0.parallel_env(num_robots=0), "num_robots must be a positive integer"),
     ],
 )
