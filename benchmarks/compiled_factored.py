@@ -1,4 +1,4 @@
-"""The compiled learners stepping a world from its robots' motion rows (`loop.Env.factored`) next
+"""The compiled learners stepping a world from its robots' motion rows (`kernel.Env.factored`) next
 to the same world stepped from the dense model, and the maze's dense path against a reference
 checkout of the code (before a change): kernel steps/s and compile time, measured in one run.
 

@@ -851,8 +851,9 @@ class TeamNavEnv(ParallelEnv):
         if missing:
             raise ValueError(f"the sim state lacks {missing}")
         uniforms = state["uniforms"]
-        if not isinstance(uniforms, list | tuple) or len(uniforms) > UNIFORM_BLOCK:
-            raise ValueError(f"uniforms must be a list of at most {UNIFORM_BLOCK} draws")
+        # (a fleet's step may extend the buffer by a block before it has read the last draw)
+        if not isinstance(uniforms, list | tuple) or len(uniforms) > 2 * UNIFORM_BLOCK:
+            raise ValueError(f"uniforms must be a list of at most {2 * UNIFORM_BLOCK} draws")
         for u in uniforms:
             if not isinstance(u, float) or not 0.0 <= u < 1.0:  # (NaN fails the range too)
                 raise ValueError(f"uniforms hold {u!r}, not a float in [0, 1)")

@@ -209,7 +209,7 @@ def test_callback_sees_the_current_tables():
 def test_counts_near_int32_and_beyond_the_schedule_tables(cls):
     """Counts that a call could push past int32 switch the kernel to int64 (and every schedule
     then takes the ``pow`` path): still the Python results; ordinary counts are int32."""
-    from cql_agents.fast import loop
+    from cql_agents.fast import arrays as kernel
     from cql_agents.fast.state import CompiledTables
 
     def make(backend):
@@ -221,9 +221,12 @@ def test_counts_near_int32_and_beyond_the_schedule_tables(cls):
             learner.load_tables(tables)
         return team
 
-    algo = loop.CQL if cls is CQL else loop.INDEPENDENT_Q
-    assert CompiledTables(cls(WORLDS["grid2"](), seed=4), algo, 10_000).arrays.n_s.dtype == np.int32
-    assert CompiledTables(make("python"), algo, 10_000).arrays.n_s.dtype == np.int64
+    algo = kernel.CQL if cls is CQL else kernel.INDEPENDENT_Q
+    assert (
+        CompiledTables.packed(cls(WORLDS["grid2"](), seed=4), algo, 10_000).arrays.n_s.dtype
+        == np.int32
+    )
+    assert CompiledTables.packed(make("python"), algo, 10_000).arrays.n_s.dtype == np.int64
     python = make("python").learn(10_000, log_interval=500)
     numba = make("numba").learn(10_000, log_interval=500)
     assert max(python.learners[0].n_s) > 2**31

@@ -76,19 +76,20 @@ def snapshot(team) -> dict:
 # ---------------------------------------------------------------------- the filter, step by step
 def compiled_filter(wrapper):
     """The kernel's belief arrays for `wrapper` and functions stepping them like the wrapper."""
-    from cql_agents.fast import loop
+    from cql_agents.fast import arrays as kernel
+    from cql_agents.fast import belief_kernel
     from cql_agents.fast.state import belief_arrays, belief_write_back
 
     belief = belief_arrays(wrapper, wrapper.unwrapped.model)
 
     def step(state, joint, terminated):
-        loop._belief_step(state, joint, terminated, belief)
-        assert not belief.state.ints[loop.B_ERROR]
+        belief_kernel.belief_step(state, joint, terminated, belief)
+        assert not belief.state.ints[kernel.B_ERROR]
         belief_write_back(wrapper, belief.state)
 
     def reset(state):
-        loop._belief_reset(state, belief)
-        assert not belief.state.ints[loop.B_ERROR]
+        belief_kernel.belief_reset(state, belief)
+        assert not belief.state.ints[kernel.B_ERROR]
         belief_write_back(wrapper, belief.state)
 
     return step, reset

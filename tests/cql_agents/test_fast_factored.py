@@ -13,7 +13,8 @@ from equality import assert_same  # noqa: E402
 from test_fast import snapshot  # noqa: E402
 
 from cql_agents import CQL, IndependentQ  # noqa: E402
-from cql_agents.fast import loop  # noqa: E402
+from cql_agents.fast import arrays as kernel  # noqa: E402
+from cql_agents.fast import loop
 from cql_agents.fast.state import _env_arrays, _env_write_back, belief_arrays  # noqa: E402
 from topo_nav_env import grid_v0, maze_v0, warehouse_v0  # noqa: E402
 
@@ -93,9 +94,9 @@ class Twins:
         joint = 0
         for a in actions:
             joint = joint * self.num_actions + a
-        s = int(self.env.ints[loop.E_STATE])
+        s = int(self.env.ints[kernel.E_STATE])
         assert s == self.python.joint_state
-        s2, key2, collision, terminated, reward, ok = loop._env_advance(
+        s2, key2, collision, terminated, reward, ok = loop.env_advance(
             s, joint, self.env, self.belief
         )
         _, rewards, terms, truncs, infos = self.python.step(
@@ -109,7 +110,7 @@ class Twins:
             rewards["robot_0"],
         )
         if terminated or truncs["robot_0"]:
-            loop._env_reset(self.env, self.belief)
+            loop.env_reset(self.env, self.belief)
             self.python.reset()
         return collision, terminated
 
@@ -192,9 +193,9 @@ def test_the_margin_hands_the_step_to_the_joint_row(world, monkeypatch):
         # the same draw without the margin: the hierarchical pick alone
         plain = twins.env._replace(motion=twins.env.motion._replace(margin=0.0))
         saved = twins.env.ints.copy()
-        s = int(saved[loop.E_STATE])
+        s = int(saved[kernel.E_STATE])
         joint = int(np.ravel_multi_index(actions, [twins.num_actions] * twins.num_robots))
-        hierarchical, *_ = loop._env_advance(s, joint, plain, twins.belief)
+        hierarchical, *_ = loop.env_advance(s, joint, plain, twins.belief)
         twins.env.ints[:] = saved
         twins.step(actions)
         differs += hierarchical != twins.python.joint_state

@@ -341,7 +341,7 @@ def test_a_fleets_moves_succeed_at_their_rate_when_one_draw_cannot_hold_them(num
     # draw, which 64 robots use up (53 bits): a fleet's pick then goes on with the next draw
     env = warehouse_v0.parallel_env(num_robots=num_robots, aisles=32, max_cycles=1000)
     env.reset(seed=0)
-    unread = np.random.default_rng(0).random(20_000).tolist()
+    unread = np.random.default_rng(0).random(2_000).tolist()  # (a sim state holds <= 2,048)
     env.set_sim_state({**env.get_sim_state(), "uniforms": unread})
     rows = env.unwrapped.dynamics.robot_rows
     steps, moves, successes = 400, 0, 0

@@ -36,7 +36,7 @@ BAD = [
     (_set("uniforms", [True]), r"uniforms hold True"),
     (_set("uniforms", ["0.5"]), r"uniforms hold '0\.5'"),
     (_set("uniforms", "0.5"), r"uniforms must be a list"),
-    (_set("uniforms", [0.5] * 1025), r"uniforms must be a list of at most 1024 draws"),
+    (_set("uniforms", [0.5] * 2049), r"uniforms must be a list of at most 2048 draws"),
     (_set("agents", ["robot_0", "robot_0"]), r"name an agent twice"),
     (_set("agents", ["robot_0", "robot_1", "robot_1"]), r"name an agent twice"),
     (_set("agents", ["robot_1"]), r"agents must be none or all of"),

@@ -8,7 +8,11 @@ and sparse tables (``tables="sparse"``, bare worlds) both run compiled. For the 
 exactly: tables, counters, histories, random-stream states (the env's and the sensor's too), the
 belief and logger rows (all but ``wall_time``/``steps_per_second``), for CQL and every tabular
 baseline; a model can move between the backends at any step. `evaluate_compiled` runs
-Monte-Carlo episodes of a team's `predict` policy the same way. See `cql_agents.fast.state`.
+Monte-Carlo episodes of a team's `predict` policy the same way. See `cql_agents.fast.state`
+(the packing of the arrays) and `cql_agents.fast.loop` (the kernels: the env twin in
+`env_kernel`, the belief filter's in `belief_kernel`, the learners' with BAP in
+`learner_kernel`, their arguments in `arrays`; numba's cache is keyed on all of them,
+`cql_agents.fast.cache`).
 """
 
 from __future__ import annotations
@@ -21,6 +25,10 @@ except ImportError as error:  # pragma: no cover - exercised by monkeypatching i
         '(or pip install numba); backend="python" works without it'
     ) from error
 
-from cql_agents.fast.state import evaluate_compiled, learn_compiled
+from cql_agents.fast import arrays, belief_kernel, cache, env_kernel, learner_kernel, loop
+
+cache.guard([arrays, env_kernel, belief_kernel, learner_kernel, loop])
+
+from cql_agents.fast.state import evaluate_compiled, learn_compiled  # noqa: E402
 
 __all__ = ["evaluate_compiled", "learn_compiled"]

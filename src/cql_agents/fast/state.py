@@ -14,7 +14,7 @@ in chunks grows them in place (rows and replay slots are allocated up front, len
 reading ``team.learners`` (within the table budget) loads them into the Python tables, so that
 the Python backend continues from exactly where the kernel stopped. The arrays are laid out for the kernel (one record per
 state, see `state_records`; the dense model's outcome records, `env_tables`, or the robots'
-motion rows, `motion_tables`); sparse tables number their states in a hash table (`loop.Keys`),
+motion rows, `motion_tables`); sparse tables number their states in a hash table (`kernel.Keys`),
 with rows for every state ``max_states`` allows within the budget (lent page by page); CQL's and JointActionQ's robots, whose joint-action rows get the same
 updates, share one table while their tables are equal (`_shared`). The cyclic garbage collector
 is paused while tables are converted (`_gc_paused`: the tens of thousands of small lists made
@@ -36,12 +36,14 @@ import sys
 import time
 import weakref
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from cql_agents import learners as L
-from cql_agents.fast import loop
+from cql_agents.fast import arrays as kernel
+from cql_agents.fast import learner_kernel, loop
 from cql_agents.metrics import IntervalStats
 from cql_agents.progress import ProgressLine
 from cql_agents.replay import COLUMNS, DTYPES
@@ -52,12 +54,12 @@ from topo_nav_env.core import UNIFORM_BLOCK as ENV_BLOCK
 from topo_nav_env.model import CDF_SNAP
 
 ALGORITHM_CODES: dict[type, int] = {
-    L.CoordinatedQLearner: loop.CQL,
-    L.JointActionQLearner: loop.JOINT_ACTION_Q,
-    L.CentralQLearner: loop.CENTRAL_Q,
-    L.IndependentQLearner: loop.INDEPENDENT_Q,
-    L.DistributedQLearner: loop.DISTRIBUTED_Q,
-    L.HystereticQLearner: loop.HYSTERETIC_Q,
+    L.CoordinatedQLearner: kernel.CQL,
+    L.JointActionQLearner: kernel.JOINT_ACTION_Q,
+    L.CentralQLearner: kernel.CENTRAL_Q,
+    L.IndependentQLearner: kernel.INDEPENDENT_Q,
+    L.DistributedQLearner: kernel.DISTRIBUTED_Q,
+    L.HystereticQLearner: kernel.HYSTERETIC_Q,
 }
 PROGRESS_CHUNK = 1 << 20  # steps per kernel call when only the progress bar needs Python
 SCHEDULE_SIZE = 4096  # visit counts whose schedule values the kernel looks up instead of pow
@@ -65,7 +67,7 @@ SCHEDULE_SIZE = 4096  # visit counts whose schedule values the kernel looks up i
 # the decisions were inlined; not re-measured since): CQL
 # after the first robot's choice +8% (every joint action's instead: -7%); CentralQ every joint
 # action's +15%; IndependentQ none (after the first robot's choice: +-0, every one's: -30%)
-SPECULATE = {loop.CQL: loop.SPECULATE_LAST, loop.CENTRAL_Q: loop.SPECULATE_ALL}
+SPECULATE = {kernel.CQL: kernel.SPECULATE_LAST, kernel.CENTRAL_Q: kernel.SPECULATE_ALL}
 RECORD_ALIGN = 64  # bytes: state records start on a cache line
 COPY_ROWS = 1 << 16  # rows copied at a time when the kept tables grow (bounded temporaries)
 
@@ -76,21 +78,21 @@ def schedule_tables(explore, temperature, step, epsilon) -> np.ndarray:
     themselves (so equal to the Python path by construction); larger counts use ``pow``."""
     counts = range(SCHEDULE_SIZE)
     tables = np.zeros((4, SCHEDULE_SIZE))
-    tables[loop.S_EXPLORE] = [explore(n) for n in counts]
-    tables[loop.S_TEMPERATURE] = [temperature(n) for n in counts]
+    tables[kernel.S_EXPLORE] = [explore(n) for n in counts]
+    tables[kernel.S_TEMPERATURE] = [temperature(n) for n in counts]
     if step.constant is None:
-        tables[loop.S_STEP, 1:] = [step(n) for n in counts[1:]]
+        tables[kernel.S_STEP, 1:] = [step(n) for n in counts[1:]]
     if epsilon is not None:
-        tables[loop.S_EPSILON] = [epsilon(n) for n in counts]
+        tables[kernel.S_EPSILON] = [epsilon(n) for n in counts]
     tables.flags.writeable = False
     return tables
 
 
 # ---------------------------------------------------------------------- the env
-_ENV_TABLES: weakref.WeakKeyDictionary[Any, loop.EnvTables] = weakref.WeakKeyDictionary()
+_ENV_TABLES: weakref.WeakKeyDictionary[Any, kernel.EnvTables] = weakref.WeakKeyDictionary()
 
 
-def env_tables(model) -> loop.EnvTables:
+def env_tables(model) -> kernel.EnvTables:
     """The model as `TeamNavEnv.step` and `reset` read it: ``(head, outcomes, rewards, initial)``.
 
     Per row ``s * J + a`` the outcomes of positive probability come first (in the model's order)
@@ -119,8 +121,8 @@ def env_tables(model) -> loop.EnvTables:
     if next_states.max(initial=0) >= 2**31:
         raise ValueError("backend='numba' needs fewer than 2**31 joint states")
     rewards, index = np.unique(take(model.next_rewards).astype(np.float64), return_inverse=True)
-    flags = take(model.next_collisions).astype(np.uint8) * loop.F_COLLISION
-    flags |= np.asarray(model.terminal, dtype=np.uint8)[next_states] * loop.F_TERMINAL
+    flags = take(model.next_collisions).astype(np.uint8) * kernel.F_COLLISION
+    flags |= np.asarray(model.terminal, dtype=np.uint8)[next_states] * kernel.F_TERMINAL
     wide = len(rewards) > 2**16  # then 24-byte records with a 4-byte index
     values: tuple[np.ndarray, ...] = (cdf, next_states, index.reshape(cdf.shape), flags)
     outcomes = _outcome_views(_aligned((*cdf.shape, 24 if wide else 16)), wide)
@@ -130,12 +132,12 @@ def env_tables(model) -> loop.EnvTables:
         first[...] = value[:, 0]
     initial = np.cumsum(model.initial).astype(np.float64)
     initial[-1] = 1.0
-    cached = loop.EnvTables(head, outcomes, rewards, initial)
+    cached = kernel.EnvTables(head, outcomes, rewards, initial)
     _ENV_TABLES[model] = cached
     return cached
 
 
-def motion_tables(world) -> loop.Motion:
+def motion_tables(world) -> kernel.Motion:
     """A world's motion as the kernel's factored stepper reads it, from `TeamNavEnv.dynamics`
     alone (`topo_nav_env.core.TeamDynamics`): every robot's rows (``robot_rows``: the cdf, the
     intervals ``low, width``, next poses and nodes of the outcomes of positive probability, the
@@ -173,10 +175,10 @@ def motion_tables(world) -> loop.Motion:
     )
 
 
-def _motion_arrays(num_robots: int, num_poses: int, num_actions: int, depth: int) -> loop.Motion:
-    """`loop.Motion` of these sizes: zero tables (the scan at +inf, widths 1), no swaps."""
+def _motion_arrays(num_robots: int, num_poses: int, num_actions: int, depth: int) -> kernel.Motion:
+    """`kernel.Motion` of these sizes: zero tables (the scan at +inf, widths 1), no swaps."""
     shape = (num_robots, num_poses, num_actions, depth)
-    return loop.Motion(
+    return kernel.Motion(
         scan=np.full(shape, np.inf),
         prob=np.zeros(shape),
         low=np.zeros(shape),
@@ -193,14 +195,14 @@ def _motion_arrays(num_robots: int, num_poses: int, num_actions: int, depth: int
         margin=0.0,
         snap=1.0,
         start=0,
-        work=np.zeros((loop.NUM_WORK, num_robots), dtype=np.int64),
+        work=np.zeros((kernel.NUM_WORK, num_robots), dtype=np.int64),
     )
 
 
-def _outcome_views(record: np.ndarray, wide: bool) -> loop.Outcomes:
+def _outcome_views(record: np.ndarray, wide: bool) -> kernel.Outcomes:
     """cdf (f8), next state (i4), reward index (u2, or u4 when `wide`) and flags (u1) of
     outcome records (the last axis: 16 or 24 bytes)."""
-    return loop.Outcomes(
+    return kernel.Outcomes(
         _field(record, 0, np.float64),
         _field(record, 8, np.int32),
         _field(record, 12, np.uint32 if wide else np.uint16),
@@ -227,7 +229,7 @@ def _field(record: np.ndarray, offset: int, dtype, shape: tuple[int, ...] = ()) 
 
 
 # the tables of the stepper an env does not use: one array type either way (one compiled kernel)
-_ENV_STUB = loop.EnvTables(
+_ENV_STUB = kernel.EnvTables(
     head=_outcome_views(_aligned((1, 16)), wide=False),
     outcomes=_outcome_views(_aligned((1, 1, 16)), wide=False),
     rewards=np.zeros(1),
@@ -236,10 +238,10 @@ _ENV_STUB = loop.EnvTables(
 _MOTION_STUB = _motion_arrays(1, 1, 1, 1)
 
 
-def _env_stub(num_joint: int) -> loop.Env:
+def _env_stub(num_joint: int) -> kernel.Env:
     """The env argument of the kernel's single decisions (`CompiledTables.decide`), which
     read no env: the stub tables, in the types of a real one."""
-    return loop.Env(
+    return kernel.Env(
         factored=True,
         tables=_ENV_STUB,
         motion=_MOTION_STUB,
@@ -318,7 +320,7 @@ def check_env(team) -> tuple[Any, Any]:
 
 
 # ---------------------------------------------------------------------- the belief wrapper
-# dtype and rank of each of the kernel's belief tables (`loop.BeliefTables`): the wrapper's
+# dtype and rank of each of the kernel's belief tables (`kernel.BeliefTables`): the wrapper's
 # `filter_tables()` of these names, then the model's next states and probabilities
 _BELIEF_TABLES = {
     "blocks": (np.float64, 3), "block_ptr": (np.int64, 1), "block_reading": (np.int64, 1),
@@ -331,8 +333,8 @@ _BELIEF_TABLES = {
     "action_strides": (np.int64, 1), "action_counts": (np.int64, 1),
     "next_states": (np.int64, 3), "next_probs": (np.float64, 3),
 }  # fmt: skip
-assert tuple(_BELIEF_TABLES) == loop.BeliefTables._fields
-BELIEF_TABLES = loop.BeliefTables._fields[:-2]  # the names read from `filter_tables()`
+assert tuple(_BELIEF_TABLES) == kernel.BeliefTables._fields
+BELIEF_TABLES = kernel.BeliefTables._fields[:-2]  # the names read from `filter_tables()`
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:
@@ -342,11 +344,11 @@ def _readonly(array: np.ndarray) -> np.ndarray:
     return view
 
 
-def belief_tables(wrapper, model) -> loop.BeliefTables:
+def belief_tables(wrapper, model) -> kernel.BeliefTables:
     """The kernel's constant belief tables (`BELIEF_TABLES`, then the model's next states and
     probabilities, which the joint filter predicts through); stubs without a wrapper."""
     if wrapper is None:
-        return loop.BeliefTables(
+        return kernel.BeliefTables(
             *(_readonly(np.zeros((1,) * rank, dtype)) for dtype, rank in _BELIEF_TABLES.values())
         )
     tables = wrapper.filter_tables()
@@ -355,13 +357,13 @@ def belief_tables(wrapper, model) -> loop.BeliefTables:
         np.asarray(model.next_states, dtype=np.int64),
         np.asarray(model.next_probs, dtype=np.float64),
     ]
-    out = loop.BeliefTables(*(_readonly(a) for a in arrays))
+    out = kernel.BeliefTables(*(_readonly(a) for a in arrays))
     for a, (dtype, rank) in zip(out, _BELIEF_TABLES.values(), strict=True):
         assert a.dtype == dtype and a.ndim == rank, (a.dtype, a.ndim)
     return out
 
 
-def belief_state(wrapper, model) -> loop.BeliefState:
+def belief_state(wrapper, model) -> kernel.BeliefState:
     """The wrapper's `get_sim_state` as the kernel's arrays with scratch sized for the joint
     filter: after a correction its support lies in the product of the readings' allowed pose
     sets, so a prediction makes at most that times `num_outcomes` entries (or the initial
@@ -379,24 +381,24 @@ def belief_state(wrapper, model) -> loop.BeliefState:
         initial = len(tables["initial_states"])
         cap = max(support * model.num_outcomes, initial, held, 1)
         num_states, block = model.num_states, int(tables["uniform_block"])
-    ints = np.zeros(loop.NUM_BINTS, dtype=np.int64)
+    ints = np.zeros(kernel.NUM_BINTS, dtype=np.int64)
     vals, sums = np.zeros((n, depth)), np.ones(n)
     readings = np.zeros((2, n), dtype=np.int64)
     states, probs = np.zeros(cap, dtype=np.int64), np.zeros(cap)
     rest = [] if state is None else state["uniforms"]
     buffer = np.zeros(max(block, len(rest)))
     buffer[: len(rest)] = rest
-    ints[loop.B_LEN] = len(rest)
+    ints[kernel.B_LEN] = len(rest)
     if state is not None:
         readings[:] = state["readings"]
-        ints[loop.B_MLS] = state["mls"]
+        ints[kernel.B_MLS] = state["mls"]
         if state["joint"] is None:
             vals[:], sums[:] = state["vals"], state["sums"]
         else:
             held_states, held_probs = state["joint"]
-            ints[loop.B_JOINT], ints[loop.B_COUNT] = 1, len(held_states)
+            ints[kernel.B_JOINT], ints[kernel.B_COUNT] = 1, len(held_states)
             states[: len(held_states)], probs[: len(held_states)] = held_states, held_probs
-    return loop.BeliefState(
+    return kernel.BeliefState(
         buffer=buffer,
         ints=ints,
         vals=vals,
@@ -413,13 +415,13 @@ def belief_state(wrapper, model) -> loop.BeliefState:
     )
 
 
-def belief_arrays(wrapper, model) -> loop.Belief:
-    """The kernel's `loop.Belief` for `wrapper` (stubs, not ``on``, when None)."""
+def belief_arrays(wrapper, model) -> kernel.Belief:
+    """The kernel's `kernel.Belief` for `wrapper` (stubs, not ``on``, when None)."""
     tab, bel = belief_tables(wrapper, model), belief_state(wrapper, model)
     if wrapper is None:
-        return loop.Belief(False, False, 0.0, 1, tab, np.random.default_rng(0), bel)
+        return kernel.Belief(False, False, 0.0, 1, tab, np.random.default_rng(0), bel)
     tables = wrapper.filter_tables()
-    return loop.Belief(
+    return kernel.Belief(
         on=True,
         factored=bool(tables["factored"]),
         noise=float(tables["sensor_noise"]),
@@ -430,22 +432,22 @@ def belief_arrays(wrapper, model) -> loop.Belief:
     )
 
 
-def belief_write_back(wrapper, bel: loop.BeliefState) -> None:
+def belief_write_back(wrapper, bel: kernel.BeliefState) -> None:
     """The kernel's belief arrays back into the wrapper (`set_sim_state`)."""
     ints, readings = bel.ints, bel.readings
     joint = None
-    if ints[loop.B_JOINT]:
-        count = int(ints[loop.B_COUNT])
+    if ints[kernel.B_JOINT]:
+        count = int(ints[kernel.B_COUNT])
         joint = (bel.states[:count].copy(), bel.probs[:count].copy())
     wrapper.set_sim_state(
         {
             "bit_generator": wrapper.sensor_rng.bit_generator.state,
-            "uniforms": bel.buffer[ints[loop.B_POS] : ints[loop.B_LEN]].tolist(),
+            "uniforms": bel.buffer[ints[kernel.B_POS] : ints[kernel.B_LEN]].tolist(),
             "readings": tuple(readings[0].tolist()),
             "vals": None if joint is not None else bel.vals.copy(),
             "sums": None if joint is not None else bel.sums.tolist(),
             "joint": joint,
-            "mls": int(ints[loop.B_MLS]),
+            "mls": int(ints[kernel.B_MLS]),
             "warned": wrapper.get_sim_state()["warned"],
         }
     )
@@ -515,18 +517,18 @@ def state_records(num_states: int, num_robots: int, width: int, m: int, counts, 
 def _record_bytes(algo: int, distinct: int, num_robots: int, width: int, m: int, counts) -> int:
     """Bytes a state of the kernel's tables takes: its record (`state_records`) and, for
     DistributedQ, its policy row."""
-    history = _small_int(max(m, width - 1)) if algo == loop.CQL else None
+    history = _small_int(max(m, width - 1)) if algo == kernel.CQL else None
     # (two rows: numpy leaves the stride of an axis of length 1 unspecified)
     record = state_records(2, distinct, width, m, counts, history)[0]
-    return record.strides[0] + (8 * num_robots if algo == loop.DISTRIBUTED_Q else 0)
+    return record.strides[0] + (8 * num_robots if algo == kernel.DISTRIBUTED_Q else 0)
 
 
 def state_bytes(team) -> int:
     """Bytes a visited state will take in the kernel's tables of a new `team` (whose robots'
     tables are still equal: CQL's and JointActionQ's are kept once)."""
     algo, robots = _algorithm(team), _robots(team)
-    shared = algo in (loop.CQL, loop.JOINT_ACTION_Q) and len(robots) > 1
-    m = robots[0].m if algo == loop.CQL else 1
+    shared = algo in (kernel.CQL, kernel.JOINT_ACTION_Q) and len(robots) > 1
+    m = robots[0].m if algo == kernel.CQL else 1
     width = max(robot.width for robot in robots)
     return _record_bytes(algo, 1 if shared else len(robots), len(robots), width, m, np.int32)
 
@@ -538,9 +540,70 @@ def _robots(team) -> list:
     return compiled.robots if compiled is not None else team.learners
 
 
+def _draws_beyond(algo: int, robots: list) -> int:
+    """The draws a decision may take beyond a refill (CQL's sample size; 1 otherwise)."""
+    return robots[0].k if algo == kernel.CQL else 1
+
+
+@dataclass
+class _Records:
+    """Freshly allocated per-state records (`state_records`), DistributedQ's policy rows and
+    CQL's global minimum counts, for `distinct` tables of `capacity` rows."""
+
+    q: np.ndarray
+    n_sa: np.ndarray
+    n_s: np.ndarray
+    hist: np.ndarray
+    policy: np.ndarray
+    gmin: np.ndarray
+    capacity: int
+    distinct: int
+
+    @classmethod
+    def allocate(
+        cls, team, algo: int, robots: list, distinct: int, held: int, rows: int, largest: int
+    ) -> _Records:
+        """Records for `held` states and room for `rows` (sparse tables: for every state
+        ``max_states`` allows, within the team's table budget), with counts of the narrowest
+        type that holds `largest`."""
+        # a count grows by at most one a step: int32 unless it could overflow in this call
+        counts = np.int32 if largest < 2**31 else np.int64
+        width = max(robot.width for robot in robots)
+        m = robots[0].m if algo == kernel.CQL else 1
+        history = _small_int(max(m, robots[0].num_joint - 1)) if algo == kernel.CQL else None
+        capacity = max(held, rows)
+        if team.adapter.sparse:
+            # rows for every state max_states allows, within the budget: zeroed memory that the
+            # system lends page by page as the rows are first written, so that nothing is
+            # copied as the tables grow (`_reserve_rows` grows them when the budget held less)
+            capacity = max(capacity, held + 3, team.adapter.max_states + 3)
+            record = _record_bytes(algo, distinct, len(robots), width, m, counts)
+            capacity = team.budget.rows_within(capacity, held + 3, record, team.buffer_bytes())
+        q, n_sa, n_s, hist = state_records(capacity, distinct, width, m, counts, history)
+        # DistributedQ's policy (-1: none yet); a stub for the others, which never read it
+        policy_rows = capacity if algo == kernel.DISTRIBUTED_Q else 1
+        policy = np.full((policy_rows, len(robots)), -1, dtype=np.int64)
+        gmin = np.zeros((distinct, 2), dtype=np.int64)
+        return cls(q, n_sa, n_s, hist, policy, gmin, capacity, distinct)
+
+    def learners(self, explored, ring, counters, keys, num_robots: int) -> kernel.Learners:
+        """The kernel's `Learners` of these records; one shared table is seen by every robot
+        (a robot axis of stride 0)."""
+        q, n_sa, n_s, hist, gmin = self.q, self.n_sa, self.n_s, self.hist, self.gmin
+        if self.distinct == 1 and num_robots > 1:
+            q, n_sa, n_s, hist = (_on_every_robot(a, num_robots, 1) for a in (q, n_sa, n_s, hist))
+            gmin = _on_every_robot(gmin, num_robots, 0)
+            counters = _on_every_robot(counters, num_robots, 0)
+            ring = kernel.Ring(*(_on_every_robot(a, num_robots, 0) for a in ring))
+        return kernel.Learners(
+            q=q, n_sa=n_sa, n_s=n_s, hist=hist, policy=self.policy, gmin=gmin,
+            explored=explored, ring=ring, counters=counters, keys=keys, distinct=self.distinct,
+        )  # fmt: skip
+
+
 class CompiledTables:
     """A team's learners as the kernel's arrays: the per-state records, the replay rings, the
-    streams, and with sparse tables the rows' joint states (`loop.Keys`).
+    streams, and with sparse tables the rows' joint states (`kernel.Keys`).
 
     The team keeps them (``TabularTeam.compiled``) from one compiled call to the next, so that
     learning in chunks and compiled evaluation never convert the tables to Python lists (with 4
@@ -549,128 +612,99 @@ class CompiledTables:
     (`write_back`)."""
 
     def __init__(
-        self,
-        team,
-        algo: int,
-        total_timesteps: int,
-        replay: bool = True,
-        rows: int = 0,
-        tables: list[dict[str, np.ndarray]] | None = None,
-        joint_states: np.ndarray | None = None,
+        self, team, algo: int, robots: list, arrays: kernel.Learners, streams, largest: int
     ) -> None:
-        """The team's tables packed for a call of `total_timesteps` steps (`replay`: with the
-        replay rings), with room for `rows` states; a kept `team.compiled` is copied as it is
-        (tables grown, counts widened), else `tables` (checked ones, as `tables()` gives
-        them: a loaded file's, with sparse tables its rows' `joint_states`) or the Python
-        learners' tables are converted."""
-        robots = _robots(team)
-        previous = team.compiled
+        """Tables as they are (made by `packed` or `grown`): `largest`, the largest count when
+        they were made, bounds what their count type takes (`fits`)."""
         # (a weak reference: the team holds these tables, and a cycle would keep gigabytes
         # alive after the team is dropped, until the garbage collector's next full pass)
         self._team, self.robots, self.algo = weakref.ref(team), robots, algo
-        self._call_args: tuple[loop.Hyper, loop.Env, loop.Scratch] | None = None
-        num_robots, num_joint = len(robots), robots[0].num_joint
-        width = np.array([learner.width for learner in robots], dtype=np.int64)
-        if previous is None:
-            if tables is None:
-                with _gc_paused():
-                    first = robots[0].tables()  # (one table while the robots share one)
-                    shared = team.tables_shared()
-                    tables = [first if shared else r.tables() for r in robots]
-            held = len(tables[0]["q"])
-            largest = max(int(t[key].max(initial=0)) for t in tables for key in ("n_sa", "n_s"))
-            # CQL's and JointActionQ's robots update one joint-action row identically (one
-            # reward, one next state, one step size): while their tables are equal, kept once
-            shared = _shared(algo, tables)
-        else:
-            held, shared = previous.rows, previous.arrays.distinct == 1
-            largest = previous.largest + team.num_timesteps - previous.steps_at_pack
-        # a count grows by at most one a step: int32 unless it could overflow in this call
-        counts = np.int32 if largest + total_timesteps < 2**31 else np.int64
-        self.count_bound = 2**31 if counts is np.int32 else 2**63
+        self._call_args: tuple[kernel.Hyper, kernel.Env, kernel.Scratch] | None = None
+        self.arrays, self.streams = arrays, streams
+        self.count_bound = 2**31 if arrays.n_s.dtype == np.int32 else 2**63
         self.largest, self.steps_at_pack = largest, team.num_timesteps
-        m = robots[0].m if algo == loop.CQL else 1
-        history = _small_int(max(m, num_joint - 1)) if algo == loop.CQL else None
-        capacity = max(held, rows)
-        if team.adapter.sparse:
-            # rows for every state max_states allows, within the budget: zeroed memory that the
-            # system lends page by page as the rows are first written, so that nothing is
-            # copied as the tables grow (`_reserve_rows` grows them when the budget held less)
-            capacity = max(capacity, held + 3, team.adapter.max_states + 3)
-            if previous is not None:
-                capacity = max(capacity, len(previous.arrays.keys.states))
-        distinct = 1 if shared else num_robots
-        if team.adapter.sparse:
-            record = _record_bytes(algo, distinct, num_robots, int(width.max()), m, counts)
-            capacity = team.budget.rows_within(capacity, held + 3, record, team.buffer_bytes())
-        q, n_sa, n_s, hist = state_records(capacity, distinct, int(width.max()), m, counts, history)
-        # DistributedQ's policy (-1: none yet); a stub for the others, which never read it
-        policy_rows = capacity if algo == loop.DISTRIBUTED_Q else 1
-        policy = np.full((policy_rows, num_robots), -1, dtype=np.int64)
-        gmin = np.zeros((distinct, 2), dtype=np.int64)
-        if previous is None:
-            assert tables is not None  # (read above)
-            for r, t in enumerate(tables[:distinct]):
-                q[:held, r, : width[r]] = t["q"]
-                n_sa[:held, r, : width[r]] = t["n_sa"]
-                n_s[:held, r] = t["n_s"]
-                if "history" in t:
-                    hist[:held, r, 2:] = t["history"]
-                    hist[:held, r, 1] = (t["history"] >= 0).sum(axis=1)
-                    gmin[r] = t["global_min"]
-                if "policy" in t:
-                    policy[:held, r] = t["policy"]
-            ring, counters = _replay_arrays(robots[:distinct], tables[:distinct], replay)
-        else:  # the kernel's records as they are (the rows' rings too), row block by block
-            old = previous.arrays
-            for begin in range(0, held, COPY_ROWS):
-                rows_ = slice(begin, min(held, begin + COPY_ROWS))
-                q[rows_] = old.q[rows_, :distinct]
-                n_sa[rows_] = old.n_sa[rows_, :distinct]
-                n_s[rows_] = old.n_s[rows_, :distinct]
-                if algo == loop.CQL:
-                    hist[rows_] = old.hist[rows_, :distinct]
-            policy[: min(held, policy_rows)] = old.policy[: min(held, policy_rows)]
-            gmin[:] = old.gmin[:distinct]
-            ring, counters = _kept_ring(old, distinct)
-        if shared:  # every robot's row reads the one table: a robot axis of stride 0
-            q, n_sa, n_s, hist = (_on_every_robot(a, num_robots, 1) for a in (q, n_sa, n_s, hist))
-            gmin = _on_every_robot(gmin, num_robots, 0)
-            counters = _on_every_robot(counters, num_robots, 0)
-            ring = loop.Ring(*(_on_every_robot(a, num_robots, 0) for a in ring))
-        if previous is not None:
-            keys = _grown_keys(previous.arrays.keys, capacity)
-            explored = previous.arrays.explored
-        else:
-            if joint_states is None and team.adapter.sparse:
-                joint_states = team.adapter.sparse_joint_states()
-            keys = _keys(joint_states, capacity, float(team.config.q_init))
-            explored = np.array([learner.explored for learner in robots], dtype=np.bool_)
-        self.arrays = loop.Learners(
-            q=q,
-            n_sa=n_sa,
-            n_s=n_s,
-            hist=hist,
-            policy=policy,
-            gmin=gmin,
-            explored=explored,
-            ring=ring,
-            counters=counters,
-            keys=keys,
-            distinct=distinct,
-        )
-        self.layout = loop.Layout(
+        self.layout = kernel.Layout(
             own=np.array([list(learner.own) for learner in robots], dtype=np.int64),
             rest=np.array([list(learner.rest) for learner in robots], dtype=np.int64),
             stride=np.array([learner.stride for learner in robots], dtype=np.int64),
             num_own=np.array([learner.num_own for learner in robots], dtype=np.int64),
-            width=width,
+            width=np.array([learner.width for learner in robots], dtype=np.int64),
             team_strides=np.array(team.adapter.strides, dtype=np.int64),
         )
-        if previous is not None:
-            self.streams = previous.streams
-        else:
-            self.streams = stream_arrays([learner.stream for learner in robots], self.k)
+
+    @classmethod
+    def packed(
+        cls,
+        team,
+        algo: int,
+        total_timesteps: int,
+        replay: bool = True,
+        tables: list[dict[str, np.ndarray]] | None = None,
+        joint_states: np.ndarray | None = None,
+    ) -> CompiledTables:
+        """The team's Python learners' tables, or checked `tables` (as `tables()` gives them:
+        a loaded file's, with sparse tables its rows' `joint_states`), packed for a call of
+        `total_timesteps` steps (`replay`: with the replay rings)."""
+        robots = _robots(team)
+        if tables is None:
+            with _gc_paused():
+                first = robots[0].tables()  # (one table while the robots share one)
+                shared = team.tables_shared()
+                tables = [first if shared else r.tables() for r in robots]
+        held = len(tables[0]["q"])
+        largest = max(int(t[key].max(initial=0)) for t in tables for key in ("n_sa", "n_s"))
+        # CQL's and JointActionQ's robots update one joint-action row identically (one reward,
+        # one next state, one step size): while their tables are equal, kept once
+        distinct = 1 if _shared(algo, tables) else len(robots)
+        records = _Records.allocate(
+            team, algo, robots, distinct, held, held, largest + total_timesteps
+        )
+        for r, t in enumerate(tables[:distinct]):
+            width = robots[r].width
+            records.q[:held, r, :width] = t["q"]
+            records.n_sa[:held, r, :width] = t["n_sa"]
+            records.n_s[:held, r] = t["n_s"]
+            if "history" in t:
+                records.hist[:held, r, 2:] = t["history"]
+                records.hist[:held, r, 1] = (t["history"] >= 0).sum(axis=1)
+                records.gmin[r] = t["global_min"]
+            if "policy" in t:
+                records.policy[:held, r] = t["policy"]
+        ring, counters = _replay_arrays(robots[:distinct], tables[:distinct], replay)
+        if joint_states is None and team.adapter.sparse:
+            joint_states = team.adapter.sparse_joint_states()
+        keys = _keys(joint_states, records.capacity, float(team.config.q_init))
+        explored = np.array([learner.explored for learner in robots], dtype=np.bool_)
+        arrays = records.learners(explored, ring, counters, keys, len(robots))
+        streams = stream_arrays([learner.stream for learner in robots], _draws_beyond(algo, robots))
+        return cls(team, algo, robots, arrays, streams, largest)
+
+    @classmethod
+    def grown(cls, previous: CompiledTables, total_timesteps: int, rows: int = 0) -> CompiledTables:
+        """`previous`, the team's kept tables, copied block of rows by block into tables with
+        room for `rows` states (sparse tables: within the budget) and a count type that takes
+        `total_timesteps` more steps; the replay rings, keys and streams as they are."""
+        team, algo, robots, old = previous.team, previous.algo, previous.robots, previous.arrays
+        held, distinct = previous.rows, old.distinct
+        largest = previous.largest + team.num_timesteps - previous.steps_at_pack
+        capacity = max(rows, len(old.keys.states) if old.keys.on else 0)
+        records = _Records.allocate(
+            team, algo, robots, distinct, held, capacity, largest + total_timesteps
+        )
+        for begin in range(0, held, COPY_ROWS):
+            block = slice(begin, min(held, begin + COPY_ROWS))
+            records.q[block] = old.q[block, :distinct]
+            records.n_sa[block] = old.n_sa[block, :distinct]
+            records.n_s[block] = old.n_s[block, :distinct]
+            if algo == kernel.CQL:
+                records.hist[block] = old.hist[block, :distinct]
+        kept = min(held, len(records.policy))
+        records.policy[:kept] = old.policy[:kept]
+        records.gmin[:] = old.gmin[:distinct]
+        ring, counters = _kept_ring(old, distinct)
+        keys = _grown_keys(old.keys, records.capacity)
+        arrays = records.learners(old.explored, ring, counters, keys, len(robots))
+        return cls(team, algo, robots, arrays, previous.streams, largest)
 
     @property
     def team(self):
@@ -682,12 +716,12 @@ class CompiledTables:
     @property
     def k(self) -> int:
         """The draws a decision may take beyond a refill (CQL's sample size; 1 otherwise)."""
-        return self.robots[0].k if self.algo == loop.CQL else 1
+        return _draws_beyond(self.algo, self.robots)
 
     def reserve(self, team) -> CompiledTables:
         """These tables, or the team's new ones where they lacked room for a step: the rows
         one step may number (`_reserve_rows`) and a count type that takes one more step."""
-        compiled = self if self.fits(1) else CompiledTables(team, self.algo, 1)
+        compiled = self if self.fits(1) else CompiledTables.grown(self, 1)
         team.compiled = compiled
         return _reserve_rows(team, compiled, self.algo, 1)
 
@@ -712,16 +746,16 @@ class CompiledTables:
             "n_sa": (arrays.n_sa[:rows, r, :w], None),
             "n_s": (arrays.n_s[:rows, r], None),
         }
-        if self.algo == loop.CQL:
+        if self.algo == kernel.CQL:
             per_state["history"] = (arrays.hist[:rows, r], _ordered_history)
-        if self.algo == loop.DISTRIBUTED_Q:
+        if self.algo == kernel.DISTRIBUTED_Q:
             per_state["policy"] = (arrays.policy[:rows, r], None)
         tables: dict[str, Any] = {}
         for name, (view, convert) in per_state.items():
             dtype = np.float64 if name == "q" else np.int64
             table = BlockTable(view, dtype, convert)
             tables[name] = table if lazy else np.asarray(table)
-        if self.algo == loop.CQL:
+        if self.algo == kernel.CQL:
             tables["global_min"] = arrays.gmin[r].copy()
         if self.robots[r].replay:
             counters = arrays.counters[r]
@@ -751,7 +785,7 @@ class CompiledTables:
         per_state = sum(robot.python_state_bytes() for robot in self.robots[: self.arrays.distinct])
         return self.rows * per_state
 
-    def decide(self, state: int, explore: bool, insert: bool, streams: loop.Streams) -> int:
+    def decide(self, state: int, explore: bool, insert: bool, streams: kernel.Streams) -> int:
         """The team's joint action at learner state `state` (`loop.decide`: `TabularTeam.act`
         with `explore` and `insert`, `predict` without `insert`), drawing from `streams`; the
         robots' ``explored`` flags set. A new row needs room (`reserve`)."""
@@ -770,10 +804,10 @@ class CompiledTables:
             work,
         )  # fmt: skip
 
-    def _calls(self) -> tuple[loop.Hyper, loop.Env, loop.Scratch]:
+    def _calls(self) -> tuple[kernel.Hyper, kernel.Env, kernel.Scratch]:
         """The hyperparameters, an env stub and scratch of `decide` and `update` (made once)."""
         if self._call_args is None:
-            hyper = hyperparameters(self.team, self.algo)._replace(speculate=loop.SPECULATE_NONE)
+            hyper = hyperparameters(self.team, self.algo)._replace(speculate=kernel.SPECULATE_NONE)
             num_joint = self.robots[0].num_joint
             self._call_args = (hyper, _env_stub(num_joint), scratch(self.layout, hyper, num_joint))
         return self._call_args
@@ -831,12 +865,14 @@ def compiled_tables(
     """The kept kernel arrays of a team whose (checked) `tables` were just read from a file
     (`TabularTeam.load` with ``backend="numba"``; sparse tables: their rows' `joint_states`):
     its Python learners stay empty until read."""
-    return CompiledTables(team, _algorithm(team), 0, tables=tables, joint_states=joint_states)
+    return CompiledTables.packed(
+        team, _algorithm(team), 0, tables=tables, joint_states=joint_states
+    )
 
 
 def _shared(algo: int, tables: list[dict]) -> bool:
     """Whether the robots' tables are one joint-action table (`CompiledTables`)."""
-    if algo not in (loop.CQL, loop.JOINT_ACTION_Q) or len(tables) == 1:
+    if algo not in (kernel.CQL, kernel.JOINT_ACTION_Q) or len(tables) == 1:
         return False
     first = tables[0]
     return all(
@@ -854,22 +890,22 @@ def _on_every_robot(array: np.ndarray, robots: int, axis: int) -> np.ndarray:
     return np.lib.stride_tricks.as_strided(array, tuple(shape), tuple(strides))
 
 
-def _keys(joint_states: np.ndarray | None, capacity: int, q_init: float) -> loop.Keys:
-    """`loop.Keys` of tables with room for `capacity` rows: dense ones (None), or sparse ones
+def _keys(joint_states: np.ndarray | None, capacity: int, q_init: float) -> kernel.Keys:
+    """`kernel.Keys` of tables with room for `capacity` rows: dense ones (None), or sparse ones
     whose rows hold `joint_states`, hashed."""
     if joint_states is None:
         stub = np.zeros(1, dtype=np.int64)
-        return loop.Keys(False, stub, stub, np.array([capacity], dtype=np.int64), 0.0)
+        return kernel.Keys(False, stub, stub, np.array([capacity], dtype=np.int64), 0.0)
     keys = _empty_keys(capacity, q_init)
     keys.states[: len(joint_states)] = joint_states
     keys.held[0] = len(joint_states)
-    loop.rehash(keys)
+    learner_kernel.rehash(keys)
     return keys
 
 
-def _empty_keys(capacity: int, q_init: float) -> loop.Keys:
+def _empty_keys(capacity: int, q_init: float) -> kernel.Keys:
     size = 1 << max(4, (2 * capacity - 1).bit_length())  # at most half full
-    return loop.Keys(
+    return kernel.Keys(
         True,
         np.zeros(size, dtype=np.int64),
         np.zeros(capacity, dtype=np.int64),
@@ -878,7 +914,7 @@ def _empty_keys(capacity: int, q_init: float) -> loop.Keys:
     )
 
 
-def _grown_keys(keys: loop.Keys, capacity: int) -> loop.Keys:
+def _grown_keys(keys: kernel.Keys, capacity: int) -> kernel.Keys:
     if not keys.on:
         return keys
     if capacity <= len(keys.states):
@@ -887,11 +923,11 @@ def _grown_keys(keys: loop.Keys, capacity: int) -> loop.Keys:
     count = int(keys.held[0])
     grown.states[:count] = keys.states[:count]
     grown.held[0] = count
-    loop.rehash(grown)
+    learner_kernel.rehash(grown)
     return grown
 
 
-def stream_arrays(streams, k: int = 1) -> loop.Streams:
+def stream_arrays(streams, k: int = 1) -> kernel.Streams:
     """`UniformStream`s as the kernel reads them: their Generators, and each one's unread rest
     in a row of ``buf`` (``pos[r] = [read, held]``) with room for a refill after the draws of
     an unfinished decision (at most k + 2 of them)."""
@@ -901,10 +937,10 @@ def stream_arrays(streams, k: int = 1) -> loop.Streams:
     for r, rest in enumerate(rests):
         buf[r, : len(rest)] = rest
         pos[r, 1] = len(rest)
-    return loop.Streams(tuple(stream.rng for stream in streams), buf, pos, BLOCK)
+    return kernel.Streams(tuple(stream.rng for stream in streams), buf, pos, BLOCK)
 
 
-def write_streams(streams, arrays: loop.Streams) -> None:
+def write_streams(streams, arrays: kernel.Streams) -> None:
     """The kernel's stream buffers back into the `UniformStream`s (their Generators advanced
     in place)."""
     for stream, (pos, length), row in zip(streams, arrays.pos, arrays.buf, strict=True):
@@ -913,19 +949,19 @@ def write_streams(streams, arrays: loop.Streams) -> None:
         )
 
 
-def _replay_arrays(learners, tables, learns: bool) -> tuple[loop.Ring, np.ndarray]:
+def _replay_arrays(learners, tables, learns: bool) -> tuple[kernel.Ring, np.ndarray]:
     """The replay rings as ``(robot, slot)`` arrays, one per field, a slot for every transition
     the buffers keep, and the ``[added, draws]`` counters (stubs without replay, or when the
     tables are packed for a call that does not learn: not `learns`)."""
     num_robots = len(learners)
     counters = np.zeros((num_robots, 2), dtype=np.int64)
     if not learners[0].replay or not learns:
-        return loop.Ring(*(np.zeros((num_robots, 1), dtype) for dtype in DTYPES)), counters
+        return kernel.Ring(*(np.zeros((num_robots, 1), dtype) for dtype in DTYPES)), counters
     held = [len(t["replay_s"]) for t in tables]
     # every slot of the buffer up front: zeroed memory the system lends page by page as the
     # slots are first written, so that no later call copies the rings (or the tables) to grow
     room = learners[0].buffer.capacity
-    ring = loop.Ring(*(np.zeros((num_robots, room), dtype) for dtype in DTYPES))
+    ring = kernel.Ring(*(np.zeros((num_robots, room), dtype) for dtype in DTYPES))
     for r, t in enumerate(tables):
         for buffer, name in zip(ring, COLUMNS, strict=True):
             buffer[r, : held[r]] = t[f"replay_{name}"]
@@ -933,10 +969,10 @@ def _replay_arrays(learners, tables, learns: bool) -> tuple[loop.Ring, np.ndarra
     return ring, counters
 
 
-def _kept_ring(old: loop.Learners, distinct: int) -> tuple[loop.Ring, np.ndarray]:
+def _kept_ring(old: kernel.Learners, distinct: int) -> tuple[kernel.Ring, np.ndarray]:
     """`old`'s replay rings and counters (the first `distinct` robots'), as they are: they hold
     a slot for every transition the buffers keep (`_replay_arrays`)."""
-    return loop.Ring(*(a[:distinct] for a in old.ring)), old.counters[:distinct].copy()
+    return kernel.Ring(*(a[:distinct] for a in old.ring)), old.counters[:distinct].copy()
 
 
 @contextlib.contextmanager
@@ -952,18 +988,18 @@ def _gc_paused():
             gc.enable()
 
 
-def hyperparameters(team, algo: int) -> loop.Hyper:
+def hyperparameters(team, algo: int) -> kernel.Hyper:
     """The learners' hyperparameters and schedule tables as the kernel reads them."""
     explore, temperature, step = _schedules(team)
     learner = _robots(team)[0]
     epsilon, k, m = None, 0, 0
-    if algo == loop.CQL:
+    if algo == kernel.CQL:
         epsilon, k, m = learner.epsilon, learner.k, learner.m
         if type(epsilon) is not Epsilon:
             raise NotImplementedError(
                 f"backend='numba' knows the Epsilon schedule only, got {type(epsilon).__name__}"
             )
-    return loop.Hyper(  # each field of one Python type: one compiled kernel
+    return kernel.Hyper(  # each field of one Python type: one compiled kernel
         algo=algo,
         gamma=float(learner.gamma),
         explore_start=float(explore.start),
@@ -975,24 +1011,24 @@ def hyperparameters(team, algo: int) -> loop.Hyper:
         omega=float(step.omega),
         constant_step=step.constant is not None,
         alpha=float(step.constant) if step.constant is not None else 0.0,
-        beta=float(learner.beta) if algo == loop.HYSTERETIC_Q else 0.0,
+        beta=float(learner.beta) if algo == kernel.HYSTERETIC_Q else 0.0,
         epsilon_global=epsilon is not None and epsilon.scope == "global",
         epsilon_c=float(epsilon.c) if epsilon is not None else 0.0,
         epsilon_p=float(epsilon.p) if epsilon is not None else 0.0,
         k=int(k),
         m=int(m),
-        tie_value=algo == loop.CQL and learner.tie_break == "value",
+        tie_value=algo == kernel.CQL and learner.tie_break == "value",
         replay=int(learner.replay),
         neumaier=sys.version_info >= (3, 12),
-        speculate=SPECULATE.get(algo, loop.SPECULATE_NONE),
+        speculate=SPECULATE.get(algo, kernel.SPECULATE_NONE),
         schedules=schedule_tables(explore, temperature, step, epsilon),
     )
 
 
-def scratch(layout: loop.Layout, hyper: loop.Hyper, num_joint: int) -> loop.Scratch:
+def scratch(layout: kernel.Layout, hyper: kernel.Hyper, num_joint: int) -> kernel.Scratch:
     """The kernel's scratch arrays (it cannot allocate)."""
     max_own = int(layout.num_own.max())
-    return loop.Scratch(
+    return kernel.Scratch(
         vals=np.empty(max_own),
         weights=np.empty(max_own),
         best=np.empty(max(max_own, num_joint), dtype=np.int64),
@@ -1035,16 +1071,18 @@ def learn_compiled(
 
     num_joint = _robots(team)[0].num_joint
     compiled = team.compiled
-    if compiled is None or not compiled.fits(total_timesteps):
-        compiled = team.compiled = CompiledTables(team, algo, total_timesteps)
+    if compiled is None:
+        compiled = team.compiled = CompiledTables.packed(team, algo, total_timesteps)
+    elif not compiled.fits(total_timesteps):
+        compiled = team.compiled = CompiledTables.grown(compiled, total_timesteps)
     hyper = hyperparameters(team, algo)
     env_arrays = _env_arrays(world, num_joint, reset=False)
     if team.adapter.sparse or env_arrays.factored:  # the likely next states are not tabled
-        hyper = hyper._replace(speculate=loop.SPECULATE_NONE)
+        hyper = hyper._replace(speculate=kernel.SPECULATE_NONE)
     belief = belief_arrays(wrapper, world.model if wrapper is not None else None)
-    acc = np.zeros(loop.NUM_ACC, dtype=np.int64)
-    acc[loop.A_TOTAL_EPISODES] = team.training.episodes
-    acc[loop.A_TIMESTEPS] = team.num_timesteps
+    acc = np.zeros(kernel.NUM_ACC, dtype=np.int64)
+    acc[kernel.A_TOTAL_EPISODES] = team.training.episodes
+    acc[kernel.A_TIMESTEPS] = team.num_timesteps
     facc = np.array([0.0, team.training.episode_return, team.training.cumulative])
 
     if callback is not None:
@@ -1054,9 +1092,9 @@ def learn_compiled(
     else:
         chunk = total_timesteps
     max_rows = min(chunk, total_timesteps) // log_interval + 1
-    irows = np.zeros((max_rows, loop.NUM_ACC), dtype=np.int64)
-    frows = np.zeros((max_rows, loop.NUM_FACC))
-    counters = loop.Progress(
+    irows = np.zeros((max_rows, kernel.NUM_ACC), dtype=np.int64)
+    frows = np.zeros((max_rows, kernel.NUM_FACC))
+    counters = kernel.Progress(
         acc=acc,
         facc=facc,
         irows=irows,
@@ -1080,7 +1118,7 @@ def learn_compiled(
     try:
         while remaining > 0 and not stopped:
             compiled = _reserve_rows(team, compiled, algo, remaining)
-            first_step = int(acc[loop.A_TIMESTEPS])
+            first_step = int(acc[kernel.A_TIMESTEPS])
             t0 = time.perf_counter()
             done, rows = loop.run(
                 min(remaining, chunk), hyper, env_arrays, belief, compiled.streams,
@@ -1088,23 +1126,23 @@ def learn_compiled(
             )  # fmt: skip
             t1 = time.perf_counter()
             remaining -= done
-            if belief.state.ints[loop.B_ERROR]:
+            if belief.state.ints[kernel.B_ERROR]:
                 raise RuntimeError(FILTER_ERROR)
             for i in range(rows):
-                step = int(irows[i, loop.A_TIMESTEPS])
+                step = int(irows[i, kernel.A_TIMESTEPS])
                 now = t0 + (t1 - t0) * (step - first_step) / max(done, 1)
                 stats = IntervalStats(
-                    steps=int(irows[i, loop.A_STEPS]),
-                    decisions=int(irows[i, loop.A_DECISIONS]),
-                    coordinated=int(irows[i, loop.A_COORDINATED]),
-                    optimal=int(irows[i, loop.A_OPTIMAL]),
-                    collisions=int(irows[i, loop.A_COLLISIONS]),
-                    returns_sum=float(frows[i, loop.G_RETURNS]),
-                    episodes=int(irows[i, loop.A_EPISODES]),
+                    steps=int(irows[i, kernel.A_STEPS]),
+                    decisions=int(irows[i, kernel.A_DECISIONS]),
+                    coordinated=int(irows[i, kernel.A_COORDINATED]),
+                    optimal=int(irows[i, kernel.A_OPTIMAL]),
+                    collisions=int(irows[i, kernel.A_COLLISIONS]),
+                    returns_sum=float(frows[i, kernel.G_RETURNS]),
+                    episodes=int(irows[i, kernel.A_EPISODES]),
                 )
                 team.num_timesteps = step
-                team.training.episodes = int(irows[i, loop.A_TOTAL_EPISODES])
-                team.training.cumulative = float(frows[i, loop.G_CUMULATIVE])
+                team.training.episodes = int(irows[i, kernel.A_TOTAL_EPISODES])
+                team.training.cumulative = float(frows[i, kernel.G_CUMULATIVE])
                 row = team.log_row(stats, now - start, stats.steps / max(now - tick, 1e-9))
                 tick = now
                 if progress:
@@ -1122,9 +1160,9 @@ def learn_compiled(
     return team
 
 
-def _env_arrays(world, num_joint: int, reset: bool) -> loop.Env:
+def _env_arrays(world, num_joint: int, reset: bool) -> kernel.Env:
     """The world's tables and simulation state (`TeamNavEnv.get_sim_state`) as the kernel's
-    `loop.Env`; `reset`: the episode has just been reset (no collision yet).
+    `kernel.Env`; `reset`: the episode has just been reset (no collision yet).
 
     The tables are the dense model's (`env_tables`) for games of at most `MEMO_ROWS` (state,
     joint action) rows, where the Python env too steps from joint rows, else the robots' motion
@@ -1144,7 +1182,7 @@ def _env_arrays(world, num_joint: int, reset: bool) -> loop.Env:
         [0, len(rest), sim["state"], sim["cycles"], collision, int(reset)], dtype=np.int64
     )
     factored = dynamics.num_states * num_joint > MEMO_ROWS
-    return loop.Env(
+    return kernel.Env(
         factored=factored,
         tables=_ENV_STUB if factored else env_tables(world.model),
         motion=motion_tables(world) if factored else _MOTION_STUB,
@@ -1157,15 +1195,15 @@ def _env_arrays(world, num_joint: int, reset: bool) -> loop.Env:
     )
 
 
-def _env_write_back(world, env: loop.Env, agents) -> None:
+def _env_write_back(world, env: kernel.Env, agents) -> None:
     """The kernel's env state back into the world (`TeamNavEnv.set_sim_state`)."""
     ints = env.ints
     world.set_sim_state(
         {
-            "uniforms": env.buf[ints[loop.E_POS] : ints[loop.E_LEN]].tolist(),
-            "state": int(ints[loop.E_STATE]),
-            "cycles": int(ints[loop.E_CYCLES]),
-            "last_collision": bool(ints[loop.E_COLLISION]),
+            "uniforms": env.buf[ints[kernel.E_POS] : ints[kernel.E_LEN]].tolist(),
+            "state": int(ints[kernel.E_STATE]),
+            "cycles": int(ints[kernel.E_CYCLES]),
+            "last_collision": bool(ints[kernel.E_COLLISION]),
             "agents": list(agents),
         }
     )
@@ -1184,28 +1222,34 @@ def _reserve_rows(team, compiled: CompiledTables, algo: int, remaining: int) -> 
     limit = team.adapter.max_states
     if count > limit:
         raise team.adapter.states_full_error()  # the Python loop's error at this state
-    team.compiled = CompiledTables(
-        team, algo, remaining, rows=min(max(2 * capacity, count + 3), limit + 3)
+    team.compiled = CompiledTables.grown(
+        compiled, remaining, rows=min(max(2 * capacity, count + 3), limit + 3)
     )
     return team.compiled
 
 
 def _write_back(
-    team, compiled: CompiledTables, world, wrapper, counters: loop.Progress, env: loop.Env, belief
+    team,
+    compiled: CompiledTables,
+    world,
+    wrapper,
+    counters: kernel.Progress,
+    env: kernel.Env,
+    belief,
 ) -> None:
     """The kernel's counters and env back into the team, the world and the wrapper (the
     learners' tables, and with sparse tables their rows' numbering, stay in
     ``team.compiled``)."""
     acc, facc = counters.acc, counters.facc
-    team.num_timesteps = int(acc[loop.A_TIMESTEPS])
-    team.training.episodes = int(acc[loop.A_TOTAL_EPISODES])
-    team.training.cumulative = float(facc[loop.G_CUMULATIVE])
-    team.training.episode_return = float(facc[loop.G_EPISODE_RETURN])
+    team.num_timesteps = int(acc[kernel.A_TIMESTEPS])
+    team.training.episodes = int(acc[kernel.A_TOTAL_EPISODES])
+    team.training.cumulative = float(facc[kernel.G_CUMULATIVE])
+    team.training.episode_return = float(facc[kernel.G_EPISODE_RETURN])
     team.training.pending_keys = None
     _env_write_back(world, env, world.possible_agents)
-    state = int(env.ints[loop.E_STATE])
+    state = int(env.ints[kernel.E_STATE])
     infos: dict[str, dict[str, Any]]
-    if env.ints[loop.E_RESET]:
+    if env.ints[kernel.E_RESET]:
         infos = {agent: {"collision": False} for agent in world.agents}
     else:
         infos = {agent: {"collision": world.last_collision} for agent in world.agents}
@@ -1291,7 +1335,7 @@ def evaluate_compiled(team, env, episodes: int, seed: int | None, gamma: float |
     algo = _algorithm(team)
     env.reset(seed=seed)
     # the tables are only read: the kernel's own when the team keeps them, else packed for it
-    compiled = team.compiled or CompiledTables(team, algo, 0, replay=False)
+    compiled = team.compiled or CompiledTables.packed(team, algo, 0, replay=False)
     hyper = hyperparameters(team, algo)._replace(gamma=float(gamma))
     streams = stream_arrays(team.predict_streams, max(hyper.k, 1))
     num_joint = compiled.robots[0].num_joint
