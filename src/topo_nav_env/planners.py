@@ -1,4 +1,9 @@
-"""Reference policies under sensor noise, and their Monte-Carlo evaluation.
+"""Reference policies, and their Monte-Carlo evaluation.
+
+Where V* cannot be computed (teams past the factored solver's reach), `PrioritizedPlanner`
+(`topo_nav_env.prioritized`: prioritised space-time A* on the map, replanned every step from
+the joint pose) is the reference the learners are measured against; see
+docs/planner_reference.md. The rest of this module is about sensor noise:
 
 With ``BeliefStateWrapper(env, sensor_noise > 0)`` no policy that acts on what the robots sense
 reaches V*, so learners on the wrapped env are compared with planners that use the *same
@@ -55,7 +60,7 @@ ranges share episodes (use disjoint ranges for independent estimates). The polic
 if any, is not reset between episodes.
 
 Per episode: the discounted team return ``sum_t gamma^t r_t`` (the first agent's reward; gamma
-defaults to the model's), success (the episode terminated, i.e. the joint goal was reached, and
+defaults to the world's, its model's), success (the episode terminated, i.e. the joint goal was reached, and
 no step reported ``infos[agent]["collision"]``), collision (some step did) and length. The
 standard error is the sample standard deviation (``ddof=1``) over ``sqrt(n)``. With
 ``target_se`` the evaluation runs at least `episodes` episodes, then one more at a time until
@@ -74,6 +79,7 @@ from typing import Any, Protocol
 import numpy as np
 from pettingzoo import ParallelEnv
 
+from topo_nav_env.prioritized import PrioritizedPlanner
 from topo_nav_env.solve import optimal_q
 from topo_nav_env.wrappers.belief import BeliefStateWrapper
 
@@ -81,6 +87,7 @@ __all__ = [
     "QMDP",
     "MonteCarloEvaluation",
     "Policy",
+    "PrioritizedPlanner",
     "QStarMLS",
     "evaluate_monte_carlo",
     "paired_difference",
@@ -266,7 +273,7 @@ def evaluate_monte_carlo(
         policy: anything with ``predict(observations) -> dict agent -> action``.
         episodes: number of episodes; with `target_se`, the minimum number.
         seed: episode ``i`` starts with ``env.reset(seed=seed + i)``.
-        gamma: discount of the returns (default: ``env.unwrapped.model.gamma``).
+        gamma: discount of the returns (default: ``env.unwrapped.gamma``, the model's).
         target_se: keep running, one episode at a time, until the SE is at most this (e.g.
             ``0.01 * V*``) or `max_episodes` have run.
         max_episodes: the cap with `target_se` (ignored without it).
@@ -280,11 +287,10 @@ def evaluate_monte_carlo(
         raise ValueError("policy is bound to a BeliefStateWrapper that is not env or inside it")
     episodes = _check_int("episodes", episodes, 1)
     seed = _check_int("seed", seed, 0)
-    if gamma is None:
-        model = getattr(env.unwrapped, "model", None)
-        if model is None:
-            raise ValueError("gamma is required: env has no exact model to take it from")
-        gamma = model.gamma
+    if gamma is None:  # a world's own discount, its model's (read without building the model)
+        gamma = getattr(env.unwrapped, "gamma", None)
+        if gamma is None:
+            raise ValueError("gamma is required: env has no discount to take it from")
     gamma = _check_positive("gamma", gamma, 1.0)
     if target_se is not None:
         target_se = _check_positive("target_se", target_se)
