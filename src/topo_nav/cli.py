@@ -36,6 +36,7 @@ from topo_nav.episode import OptimalPolicy, play
 from topo_nav.evaluation import evaluate_as_run
 from topo_nav.experiments import run_experiment
 from topo_nav.registry import ALGOS, ENVS, UnknownName
+from topo_nav.results import reference_names
 from topo_nav.run_files import check_writable
 from topo_nav.runs import load_run, train_run
 from topo_nav.spec import RunSpec
@@ -322,14 +323,22 @@ def _describe(summary: RunSummary) -> list[str]:
         coordination = f"coordinated by step {steps:,} (checked at the end only)"
     else:
         coordination = f"coordinated at step {steps:,}"
-    return [
+    lines = [
         f"{summary.algo} on {summary.spec.world}, seed {summary.seed}: {summary.steps:,} steps "
         f"in {summary.train_time:.1f} s ({summary.steps_per_second:,.0f} steps/s)",
         f"final evaluation ({final['episodes']} episodes): success {final['success_rate']:.1%}, "
         f"collisions {final['collision_rate']:.1%}, discounted return "
         f"{final['mean_discounted_return']:.3f}{ratio}",
-        coordination,
     ]
+    if summary.references:
+        for name, result in zip(
+            reference_names(summary.references), summary.references["final"].values(), strict=True
+        ):
+            lines.append(
+                f"reference {name} (same episodes): success {result['success_rate']:.1%}, "
+                f"discounted return {result['mean_discounted_return']:.3f}"
+            )
+    return [*lines, coordination]
 
 
 def cmd_train(args: argparse.Namespace) -> None:

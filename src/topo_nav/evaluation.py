@@ -9,10 +9,12 @@ evaluated compiled too (`cql_agents.fast.evaluate_compiled`, seconds for thousan
 their episodes start from one seeded reset and continue the streams (``reseed=False`` in
 `cql_agents.metrics.evaluate`), and their reference planners play episodes drawn the same way.
 
-Under sensor noise (the belief worlds) no policy reaches V*: the reference is then the planners
-of `registry.reference_policies` (Q*-MLS, QMDP), evaluated on the same episodes as the learner.
-Every evaluation row carries ``eval_reference_ratio`` (return / Q*-MLS's); the steps to the
-reference are those of the first evaluation whose return is >= `REFERENCE_SHARE` of Q*-MLS's.
+The planners of `registry.reference_policies` are evaluated on the same episodes as the
+learner: under sensor noise (the belief worlds, where no policy reaches V*) Q*-MLS and QMDP; on a
+world whose exact model is over its budget the prioritised planner (beyond 4 robots the only
+reference: factored V* is out of reach too). Every evaluation row then carries
+``eval_reference_ratio`` (return / the first reference's); the steps to the reference are those
+of the first evaluation whose return is >= `REFERENCE_SHARE` of the first reference's.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from topo_nav import registry
 from topo_nav.spec import RunSettings
 
 EVAL_SEED, FINAL_SEED = 10_000, 20_000
-REFERENCE_SHARE = 0.95  # of Q*-MLS's return: the belief worlds' target
+REFERENCE_SHARE = 0.95  # of the first reference's return (Q*-MLS: the belief worlds' target)
 
 
 def compiled(settings: RunSettings) -> bool:
@@ -91,8 +93,8 @@ class Evaluator:
     ) -> None:
         self.env, self.v_star, self.settings = env, v_star, settings
         self._references = references
-        self.reference = {
-            key: results["q_mls"]["mean_discounted_return"] if results else None
+        self.reference = {  # the first reference planner's return (see `reference_policies`)
+            key: next(iter(results.values()))["mean_discounted_return"] if results else None
             for key, results in references.items()
         }
         self.rows: dict[int, dict] = {}

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from topo_nav.registry import REFERENCE_NAMES
 from topo_nav.results import curves, group_runs, mean_band
 from topo_nav.run_files import METRICS, atomic_write, read_metrics, read_summary
 
@@ -26,8 +27,9 @@ PANELS = (
     ("coordination_probability", "probability of coordination"),
     ("eval_return_ratio", "greedy return / V*"),
 )
-# under sensor noise the reference is Q*-MLS on the same episodes, not V*
-REFERENCE_PANEL = ("eval_reference_ratio", "greedy return / Q*-MLS's")
+# with reference planners (under sensor noise, or past the exact model's budget) the panel
+# compares with the first of them on the same episodes (Q*-MLS: not V*, which no policy reaches)
+REFERENCE_PANEL = ("eval_reference_ratio", "greedy return / {}'s")
 
 
 def _pyplot():
@@ -108,19 +110,27 @@ def _plot_run(run_dir: Path, path: Path) -> Path:
 
 
 def _reference_lines(runs: dict) -> dict[str, float] | None:
-    """Q*-MLS (1) and QMDP as shares of Q*-MLS's return, when the runs have references."""
+    """The reference planners' returns as shares of the first one's, when the runs have
+    references (Q*-MLS 1 and QMDP under sensor noise)."""
     summaries = [s for members in runs.values() for _, s in members]
     if not summaries or not all(s.references for s in summaries):
         return None
     refs = summaries[0].references["eval"]
-    q_mls = refs["q_mls"]["mean_discounted_return"]
-    return {"Q*-MLS": 1.0, "QMDP": refs["qmdp"]["mean_discounted_return"] / q_mls}
+    primary = next(iter(refs.values()))["mean_discounted_return"]
+    return {
+        REFERENCE_NAMES.get(key, key): result["mean_discounted_return"] / primary
+        for key, result in refs.items()
+    }
 
 
 def _plot_curves(world: str, runs: dict, path: Path) -> Path:
     plt = _pyplot()
     references = _reference_lines(runs)
-    panels = PANELS if references is None else (*PANELS[:2], REFERENCE_PANEL)
+    if references is None:
+        panels, primary = PANELS, ""
+    else:
+        primary = next(iter(references))
+        panels = (*PANELS[:2], (REFERENCE_PANEL[0], REFERENCE_PANEL[1].format(primary)))
     fig, axes = plt.subplots(1, len(panels), figsize=(14, 3.8))
     algos = []
     for index, ((algo, steps), members) in enumerate(runs.items()):
@@ -148,9 +158,9 @@ def _plot_curves(world: str, runs: dict, path: Path) -> Path:
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         if column == REFERENCE_PANEL[0] and references is not None:  # (its panel needs them)
-            for (name, value), dashes in zip(references.items(), ("--", ":"), strict=True):
+            for (name, value), dashes in zip(references.items(), ("--", ":", "-."), strict=False):
                 ax.axhline(value, color="black", linestyle=dashes, linewidth=1, label=name)
-            ax.axhline(0.95, color="grey", linewidth=0.8, label="95% of Q*-MLS (target)")
+            ax.axhline(0.95, color="grey", linewidth=0.8, label=f"95% of {primary} (target)")
         low, high = ax.get_ylim()
         if column == "eval_return_ratio" and (low < -1 or high > 1.2):
             ax.set_ylim(max(low, -1), min(high, 1.2))  # a failing learner would squash the rest

@@ -33,10 +33,11 @@ from typing import Any
 from cql_agents.team import ALGORITHMS, TabularTeam
 from topo_nav.safe_files import UnsafeFileError, read_bounded
 from topo_nav_env import grid_v0, maze_v0, topo_v0, warehouse_v0
+from topo_nav_env.core import TeamNavEnv
 from topo_nav_env.factored import FactoredGame, optimal_values
 from topo_nav_env.maps import DEFAULT_LIMITS
-from topo_nav_env.model import JointCounts, ModelTooLargeError, check_budget_bytes
-from topo_nav_env.planners import QMDP, QStarMLS
+from topo_nav_env.model import JointCounts, ModelTooLargeError, check_budget, check_budget_bytes
+from topo_nav_env.planners import QMDP, PrioritizedPlanner, QStarMLS
 from topo_nav_env.solve import optimal_q
 from topo_nav_env.wrappers import BeliefStateWrapper
 
@@ -317,13 +318,33 @@ def optimal_value(env: Any) -> float | None:
     return float(optimal_q(model)[model.start_state].max())
 
 
+REFERENCE_NAMES = {"q_mls": "Q*-MLS", "qmdp": "QMDP", "planner": "prioritised planner"}
+
+
+def dense_model_fits(env: Any) -> bool:
+    """Whether the exact model of a topo_nav world fits its ``model_budget_bytes``, from the
+    estimate (the model is not built)."""
+    base = env.unwrapped
+    counts = base.joint_counts()
+    try:
+        check_budget(counts.model_bytes(base.rules.swap_collision), base.model_budget_bytes, "")
+    except ModelTooLargeError:
+        return False
+    return True
+
+
 def reference_policies(env: Any) -> dict[str, Any]:
-    """Planners that act on what the learners see, as their reference: on a belief-wrapped
-    world Q*-MLS (the paper's rule with the true Q*) and QMDP (`topo_nav_env.planners`); none
-    elsewhere (there V* is the reference)."""
-    if not isinstance(env, BeliefStateWrapper):
-        return {}
-    return {"q_mls": QStarMLS(env), "qmdp": QMDP(env)}
+    """Planners played on the learners' evaluation episodes as their reference, the first the
+    one their return is compared with (`REFERENCE_NAMES` names them): on a belief-wrapped world
+    Q*-MLS (the paper's rule with the true Q*) and QMDP; on a world whose exact model is over
+    its budget the prioritised planner (`topo_nav_env.planners.PrioritizedPlanner`, from the
+    true joint pose; past 4 robots, where factored V* is out of reach too, the only reference);
+    none elsewhere (there V* is the reference)."""
+    if isinstance(env, BeliefStateWrapper):
+        return {"q_mls": QStarMLS(env), "qmdp": QMDP(env)}
+    if isinstance(env.unwrapped, TeamNavEnv) and not dense_model_fits(env):
+        return {"planner": PrioritizedPlanner(env)}
+    return {}
 
 
 # ---------------------------------------------------------------------- algorithms

@@ -6,7 +6,8 @@
 - `coordination_cell`, `stays_coordinated`, `table_row`, `compare_table`: one markdown table per
   world (steps to coordination, final success and collision rates, discounted return / V*,
   coordination probability at the end, whether it stays coordinated, wall time and steps/s),
-  and under sensor noise a second one against the reference planners.
+  then the reference planners' rows, and where there are reference planners (under sensor
+  noise, or when the exact model is over its budget) a second table against them.
 """
 
 from __future__ import annotations
@@ -176,11 +177,35 @@ def table_row(algo: str, steps: int, runs: Runs) -> dict:
         row["reached_reference"] = sum(not math.isinf(r) for r in reached)
         first = summaries[0].references
         assert first is not None  # every summary has references (checked above)
-        refs = first["final"]
-        row["qmdp_ratio"] = (
-            refs["qmdp"]["mean_discounted_return"] / refs["q_mls"]["mean_discounted_return"]
-        )
+        names, refs = reference_names(first), first["final"]
+        primary = next(iter(refs.values()))["mean_discounted_return"]
+        row["reference"] = names[0]
+        row["other_references"] = {
+            label: result["mean_discounted_return"] / primary
+            for label, result in zip(names[1:], list(refs.values())[1:], strict=True)
+        }
     return row
+
+
+def reference_names(references: dict[str, dict]) -> list[str]:
+    """The printed names of a summary's reference planners, the first the compared one."""
+    return [registry.REFERENCE_NAMES.get(key, key) for key in references["final"]]
+
+
+def reference_rows(summary: RunSummary) -> list[str]:
+    """Rows of the compare table for the reference planners of `summary`'s world: their final
+    success, collision rate and return / V*, on the learner's final evaluation episodes."""
+    assert summary.references is not None
+    v_star, rows = summary.optimal_value, []
+    for label, result in zip(
+        reference_names(summary.references), summary.references["final"].values(), strict=True
+    ):
+        ratio = result["mean_discounted_return"] / v_star if v_star else math.nan
+        rows.append(
+            f"| {label} (reference) | - | - | - | {result['success_rate']:.1%} "
+            f"| {result['collision_rate']:.1%} | {ratio:.3f} | - | - | - | - |"
+        )
+    return rows
 
 
 HEADER = (
@@ -190,17 +215,19 @@ HEADER = (
     "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|"
 )
 REFERENCE_HEADER = (
-    "| algo | seeds | final return / Q*-MLS (mean) | seeds with final >= {share:.0%} Q*-MLS "
-    "| first evaluation >= {share:.0%} Q*-MLS: median (seeds reaching it) | QMDP / Q*-MLS |\n"
-    "|---|---:|---:|---:|---|---:|"
+    "| algo | seeds | final return / {ref} (mean) | seeds with final >= {share:.0%} {ref} "
+    "| first evaluation >= {share:.0%} {ref}: median (seeds reaching it) |{others}\n"
+    "|---|---:|---:|---:|---|{rules}"
 )
 
 
 def compare_table(groups: dict[tuple[str, int], Runs]) -> str:
-    """A markdown table, one row per (algo, budget); under sensor noise a second table against
-    the reference planners (Q*-MLS, QMDP) evaluated on the same episodes."""
+    """A markdown table, one row per (algo, budget), then one per reference planner; where there
+    are reference planners (`registry.reference_policies`: under sensor noise, or when the exact
+    model is over its budget) a second table against the first of them, on the same episodes."""
     lines: list[str] = [HEADER]
     reference_lines: list[str] = []
+    planner_rows: list[str] = []
     for (algo, steps), runs in groups.items():
         r = table_row(algo, steps, runs)
         lines.append(
@@ -211,15 +238,26 @@ def compare_table(groups: dict[tuple[str, int], Runs]) -> str:
             f"| {r['wall_time']:.1f} s | {r['steps_per_second']:,.0f} |"
         )
         if "reference_ratio" in r:
+            others = r["other_references"]
             if not reference_lines:
-                reference_lines.append(REFERENCE_HEADER.format(share=REFERENCE_SHARE))
+                planner_rows = reference_rows(runs[0][1])
+                reference_lines.append(
+                    REFERENCE_HEADER.format(
+                        ref=r["reference"],
+                        share=REFERENCE_SHARE,
+                        others="".join(f" {name} / {r['reference']} |" for name in others),
+                        rules="---:|" * len(others),
+                    )
+                )
             median = r["steps_to_reference"]
             reached = "never" if math.isinf(median) else f"{median:,.0f}"
             reference_lines.append(
                 f"| {algo} | {r['seeds']} | {r['reference_ratio']:.3f} "
                 f"| {r['at_reference']}/{r['seeds']} "
-                f"| {reached} ({r['reached_reference']}/{r['seeds']}) | {r['qmdp_ratio']:.3f} |"
+                f"| {reached} ({r['reached_reference']}/{r['seeds']}) |"
+                + "".join(f" {ratio:.3f} |" for ratio in others.values())
             )
+    lines += planner_rows
     text = "\n".join(lines)
     if reference_lines:
         text += "\n\n" + "\n".join(reference_lines)

@@ -44,18 +44,19 @@ class RunSummary:
         optimal_value: V*(start) of the world's exact model; None without one.
         final_evaluation: the final greedy evaluation: the fields of
             `cql_agents.metrics.Evaluation`, ``return_ratio`` (return / V*, or None) and
-            ``reference_ratio`` (return / Q*-MLS's, or None).
+            ``reference_ratio`` (return / the first reference planner's, or None).
         coordinated: whether the final evaluation meets `Evaluation.coordinated` (success >= 99%,
             return >= 98% of V*).
         steps_to_coordination: the first evaluation step that met it (the budget when only the
             final evaluation did); None if none did.
         coordination_checked: ``"periodic"``; ``"final"`` in runs that were evaluated at the
             end only (``steps_to_coordination`` is then an upper bound).
-        references: under sensor noise, the reference planners' evaluations on the learner's
-            episodes, ``{"eval": {"q_mls": ..., "qmdp": ...}, "final": {...}}`` (each an
-            `Evaluation` as a dict); None elsewhere.
+        references: the reference planners' evaluations on the learner's episodes
+            (`topo_nav.registry.reference_policies`), ``{"eval": {"q_mls": ..., "qmdp": ...},
+            "final": {...}}`` under sensor noise, ``{"eval": {"planner": ...}, ...}`` where the
+            exact model is over its budget (each an `Evaluation` as a dict); None elsewhere.
         steps_to_reference: the first evaluation step whose return reached
-            `topo_nav.evaluation.REFERENCE_SHARE` of Q*-MLS's; None if none did (or no
+            `topo_nav.evaluation.REFERENCE_SHARE` of the first reference's; None if none did (or no
             reference).
         model: the saved model's file name in the run directory.
         files: ``{name: {"size": bytes, "sha256": hex}}`` of the model and ``metrics.csv`` as

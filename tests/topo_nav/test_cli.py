@@ -316,3 +316,30 @@ def test_train_sb3_is_evaluated_periodically(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["coordination_checked"] == "periodic"
     assert summary["family"] == "sb3"
+
+
+def test_a_world_past_its_model_budget_reports_the_planner_next_to_the_learner(tmp_path, capsys):
+    from topo_nav import registry
+    from topo_nav.results import compare_table, group_runs
+    from topo_nav_env.planners import PrioritizedPlanner
+
+    big = registry.make_env_fn("warehouse", robots=4)()
+    assert list(registry.reference_policies(big)) == ["planner"]
+    assert isinstance(registry.reference_policies(big)["planner"], PrioritizedPlanner)
+    assert registry.reference_policies(registry.make_env_fn("grid-2x2")()) == {}
+    out = tmp_path / "runs" / "r"
+    code, printed, _ = run(
+        capsys, "train", "--env", "grid-2x2", "--steps", "2000", "--set", "model_budget_bytes=1000",
+        "--out", out, "--no-progress", *TINY,
+    )  # fmt: skip
+    assert code == 0
+    assert "reference prioritised planner (same episodes): success 100.0%" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["references"]["final"]["planner"]["episodes"] == 10
+    assert summary["final_evaluation"]["reference_ratio"] is not None
+    with (out / "metrics.csv").open() as f:
+        rows = [row for row in csv.DictReader(f) if row["eval_success_rate"] not in ("", "nan")]
+    assert rows and all(row["eval_reference_ratio"] not in ("", "nan") for row in rows)
+    (table,) = [compare_table(groups) for groups in group_runs(tmp_path / "runs").values()]
+    assert "| prioritised planner (reference) | - | - | - | 100.0% | 0.0% |" in table
+    assert "final return / prioritised planner (mean)" in table
