@@ -11,8 +11,9 @@ Each world module (`grid_v0`, `maze_v0`, `topo_v0`, `warehouse_v0`) has `env()` 
 `parallel_env()` and `raw_env`; `env.unwrapped.rules` is the reward rule every stepper reads
 (`topo_nav_env.rules`), `env.unwrapped.model` the exact team Markov game (`topo_nav_env.model`),
 solved by `topo_nav_env.solve` and stepped in batches by `topo_nav_env.vector.VectorTeamEnv`.
-`topo_nav_env.planners` has the reference policies under sensor noise (Q*-MLS, QMDP on the
-belief) and their Monte-Carlo evaluation on common random numbers.
+`topo_nav_env.planners` has the reference policies (the prioritised planner where V* is out of
+reach; Q*-MLS and QMDP on the belief under sensor noise) and their Monte-Carlo evaluation on
+common random numbers.
 
 Envs pickle (for worker processes); unpickling an env, like any pickle, runs whatever code the
 pickle names, so unpickle only what you or a source you trust pickled.
