@@ -431,12 +431,7 @@ class TabularTeam:
                 joint = controller.unseen_action(allowed)
             else:
                 joint = controller.act(key, allowed, explore)
-            own = self.adapter.own_actions(joint)
-            return {
-                a: own[i] + starts[i]
-                for i, a in enumerate(self.adapter.agents)
-                if a in observations
-            }
+            return self._own_actions(joint, observations)
         actions = {}
         for agent, learner, start, key in zip(
             self.adapter.agents, self.learners, starts, keys, strict=True

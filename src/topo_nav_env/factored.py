@@ -19,6 +19,7 @@ floats as ``backend="numpy"``; None picks numba when it is importable.
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from collections import OrderedDict
@@ -34,11 +35,6 @@ from topo_nav_env.model import check_budget, count_text, decode_index, encode_in
 from topo_nav_env.motion import MotionModel
 from topo_nav_env.rules import TeamRules
 from topo_nav_env.solve import check_deterministic_policy, converged, fixed_point
-
-try:
-    from numba import njit
-except ImportError:  # the [fast] extra is optional
-    njit = None  # type: ignore[assignment]
 
 BACKENDS = ("numpy", "numba")
 SMALL_SLAB = 1 << 14  # numpy contracts slabs of x smaller than this all at once
@@ -373,10 +369,15 @@ def _block_max_loops(w1, nxt, prob, p, rows, corrections, terminal, out):  # pra
         out[r] = best
 
 
-if njit is None:
-    _COMPILED = None
-else:
-    _COMPILED = (
+@functools.cache
+def _compiled() -> tuple[Any, Any] | None:
+    """The compiled contraction and block maximum, or None without numba (imported on first
+    use: listing a world's sizes needs no compiler)."""
+    try:
+        from numba import njit
+    except ImportError:  # the [fast] extra is optional
+        return None
+    return (
         njit(cache=True, boundscheck=False)(_contract_loops),
         njit(cache=True, boundscheck=False)(_block_max_loops),
     )
@@ -384,18 +385,19 @@ else:
 
 def _check_backend(backend: str | None) -> str:
     if backend is None:
-        return "numpy" if njit is None else "numba"
+        return "numpy" if _compiled() is None else "numba"
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS} or None, got {backend!r}")
-    if backend == "numba" and njit is None:
+    if backend == "numba" and _compiled() is None:
         raise ImportError('backend="numba" needs numba: pip install "topo-nav[fast]"')
     return backend
 
 
 def _contract(backend: str, x: np.ndarray, nxt: np.ndarray, prob: np.ndarray, out) -> None:
     if backend == "numba":
-        assert _COMPILED is not None  # checked by _check_backend
-        _COMPILED[0](x, nxt, prob, out)
+        compiled = _compiled()
+        assert compiled is not None  # checked by _check_backend
+        compiled[0](x, nxt, prob, out)
     else:
         _contract_numpy(x, nxt, prob, out)
 
@@ -466,7 +468,8 @@ def _bellman(game: FactoredGame, backend: str) -> Callable[[np.ndarray], np.ndar
         return lambda values: np.concatenate(
             [q.max(axis=1) for q in _q_blocks(game, values, backend)]
         )
-    assert _COMPILED is not None  # checked by _check_backend
+    compiled = _compiled()
+    assert compiled is not None  # checked by _check_backend
     partial = _Partial(game, backend)
     nxt, prob = _tables(game)
     rows, corrections = _block_rows(game)
@@ -476,7 +479,7 @@ def _bellman(game: FactoredGame, backend: str) -> Callable[[np.ndarray], np.ndar
         w1 = partial(values)
         out = np.empty((game.num_poses, game.block))
         for p in range(game.num_poses):
-            _COMPILED[1](w1, nxt, prob, p, rows[p], corrections[p], terminal[p], out[p])
+            compiled[1](w1, nxt, prob, p, rows[p], corrections[p], terminal[p], out[p])
         return out.reshape(-1)
 
     return backup

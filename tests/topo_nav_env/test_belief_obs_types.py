@@ -225,12 +225,15 @@ def test_pickles_keep_the_joint_filter_the_warning_and_an_unreset_stream():
 
 @pytest.mark.parametrize("output", ["mls", "belief"])
 def test_pickles_hold_no_model_and_no_filter_tables(output):
+    pytest.importorskip("numba")  # (the compiled backend packs the tables)
+    from cql_agents.fast.belief_tables import filter_tables
+
     wrapped = mid_episode(maze_v0.parallel_env, "one_hot", output)
-    tables = wrapped.filter_tables()  # built and held by the wrapper
+    tables = filter_tables(wrapped)  # built and kept while the wrapper lives
     size = len(pickle.dumps(wrapped))
     assert size < len(pickle.dumps(wrapped.unwrapped)) + 40_000, size  # the model: ~80 MB
     twin = pickle.loads(pickle.dumps(wrapped))
-    rebuilt = twin.filter_tables()
+    rebuilt = filter_tables(twin)
     assert rebuilt.keys() == tables.keys()
     for key, value in tables.items():
         np.testing.assert_array_equal(rebuilt[key], value, err_msg=key)

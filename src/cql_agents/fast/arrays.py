@@ -127,7 +127,7 @@ class Env(NamedTuple):
 
 
 class BeliefTables(NamedTuple):
-    """`BeliefStateWrapper.filter_tables()` (these names) and the model's next states and
+    """`belief_tables.filter_tables` (these names) and the model's next states and
     probabilities, which the joint filter predicts through (`state.belief_tables`)."""
 
     blocks: np.ndarray

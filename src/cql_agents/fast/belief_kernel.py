@@ -19,7 +19,7 @@ from cql_agents.fast.arrays import (
 # ---------------------------------------------------------------------- the belief wrapper
 # `BeliefStateWrapper`'s sensor and exact filter (`topo_nav_env.wrappers.belief`), repeated
 # operation for operation, on a `Belief`: its constant tables `tab` (`BeliefTables`, from the
-# wrapper's `filter_tables()`) and its state `bel` (`BeliefState`, from `get_sim_state()`).
+# wrapper, `belief_tables.filter_tables`) and its state `bel` (`BeliefState`, from `get_sim_state()`).
 
 
 @njit(cache=True, _nrt=False)

@@ -5,7 +5,7 @@ The conversion goes through the learners' public state: `tables()`/`load_tables(
 and `load` use) and `UniformStream.get_state()`/`set_state()`; the env's state is its Generator
 ``np_random``, the unread rest of its uniform buffer, the joint state and the step counter. A
 belief wrapper (`BeliefStateWrapper(world, output="mls")`) adds its constant tables
-(`filter_tables()`, see `belief_tables`) and its sensor and filter state (`get_sim_state()` /
+(`cql_agents.fast.belief_tables.filter_tables`, see `belief_tables`) and its sensor and filter state (`get_sim_state()` /
 `set_sim_state()`, see `belief_state`): its Generator is read by the kernel in place. The
 team keeps the kernel's arrays between calls (``team.compiled``, a `CompiledTables`): learning
 in chunks grows them in place (rows and replay slots are allocated up front, lent page by page),
@@ -44,6 +44,7 @@ import numpy as np
 from cql_agents import learners as L
 from cql_agents.fast import arrays as kernel
 from cql_agents.fast import learner_kernel, loop
+from cql_agents.fast.belief_tables import filter_tables
 from cql_agents.metrics import IntervalStats
 from cql_agents.progress import ProgressLine
 from cql_agents.replay import COLUMNS, DTYPES
@@ -321,7 +322,7 @@ def check_env(team) -> tuple[Any, Any]:
 
 # ---------------------------------------------------------------------- the belief wrapper
 # dtype and rank of each of the kernel's belief tables (`kernel.BeliefTables`): the wrapper's
-# `filter_tables()` of these names, then the model's next states and probabilities
+# `filter_tables` of these names, then the model's next states and probabilities
 _BELIEF_TABLES = {
     "blocks": (np.float64, 3), "block_ptr": (np.int64, 1), "block_reading": (np.int64, 1),
     "block_row": (np.int64, 1), "block_base": (np.int64, 1), "allowed": (np.int64, 3),
@@ -334,7 +335,7 @@ _BELIEF_TABLES = {
     "next_states": (np.int64, 3), "next_probs": (np.float64, 3),
 }  # fmt: skip
 assert tuple(_BELIEF_TABLES) == kernel.BeliefTables._fields
-BELIEF_TABLES = kernel.BeliefTables._fields[:-2]  # the names read from `filter_tables()`
+BELIEF_TABLES = kernel.BeliefTables._fields[:-2]  # the names read from `filter_tables`
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:
@@ -351,7 +352,7 @@ def belief_tables(wrapper, model) -> kernel.BeliefTables:
         return kernel.BeliefTables(
             *(_readonly(np.zeros((1,) * rank, dtype)) for dtype, rank in _BELIEF_TABLES.values())
         )
-    tables = wrapper.filter_tables()
+    tables = filter_tables(wrapper)
     arrays = [tables[name] for name in BELIEF_TABLES]
     arrays += [
         np.asarray(model.next_states, dtype=np.int64),
@@ -373,7 +374,7 @@ def belief_state(wrapper, model) -> kernel.BeliefState:
         num_states, block = 1, 1
         state = None
     else:
-        tables = wrapper.filter_tables()
+        tables = filter_tables(wrapper)
         state = wrapper.get_sim_state()
         n, depth = tables["allowed"].shape[0], int(tables["depth"])
         support = int(np.prod(tables["allowed_count"].max(axis=1)))
@@ -420,7 +421,7 @@ def belief_arrays(wrapper, model) -> kernel.Belief:
     tab, bel = belief_tables(wrapper, model), belief_state(wrapper, model)
     if wrapper is None:
         return kernel.Belief(False, False, 0.0, 1, tab, np.random.default_rng(0), bel)
-    tables = wrapper.filter_tables()
+    tables = filter_tables(wrapper)
     return kernel.Belief(
         on=True,
         factored=bool(tables["factored"]),

@@ -74,7 +74,8 @@ Every sum has a fixed order: products added left to right (`np.add.accumulate`, 
 definition, where a matrix product or ``sum`` would leave the order to BLAS or to numpy's pairwise
 summation), repeated joint states merged in input order, totals added in index order.
 So the compiled learners (`cql_agents.fast`, ``backend="numba"``) run this sensor and filter
-bit for bit: `filter_tables` gives them the constant tables, `get_sim_state`/`set_sim_state`
+bit for bit: they pack the constant tables from `sensor`, `joint_filter` and `factored_filter`
+(`cql_agents.fast.belief_tables`), and `get_sim_state`/`set_sim_state`
 hand the sensor's stream and the belief over and back.
 
 A reading with zero likelihood under the belief (a mis-specified ``filter_noise``) never yields
@@ -133,7 +134,6 @@ from topo_nav_env.wrappers.filters import (
     FactoredFilter,
     JointFilter,
     factorable,
-    factored_stub_tables,
 )
 from topo_nav_env.wrappers.sensor import Sensor, check_noise, likelihood, neighbour_readings
 
@@ -249,7 +249,6 @@ class BeliefStateWrapper(BaseParallelWrapper):
         self._obs_cache: dict[int, np.ndarray] = {}
         self._poses_cache: dict[int, tuple[int, ...]] = {}
         self._warned = False
-        self._filter_tables: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:
@@ -396,6 +395,22 @@ class BeliefStateWrapper(BaseParallelWrapper):
 
     # ------------------------------------------------------------------ simulation state
     @property
+    def sensor(self) -> Sensor:
+        """The sensor (`topo_nav_env.wrappers.sensor.Sensor`)."""
+        return self._sensor
+
+    @property
+    def joint_filter(self) -> JointFilter:
+        """The exact joint Bayes filter (the only one when the model is not `factorable`)."""
+        return self._joint
+
+    @property
+    def factored_filter(self) -> FactoredFilter | None:
+        """The factored filter, when the model is `factorable` (it hands over to the joint one
+        when the product form breaks)."""
+        return self._factored
+
+    @property
     def sensor_rng(self) -> np.random.Generator:
         """The sensor's own Generator (read in blocks of 1024 uniforms, see the module docs)."""
         return self._sensor.rng
@@ -441,39 +456,6 @@ class BeliefStateWrapper(BaseParallelWrapper):
             target = self._factored
         target.set_state(state)
         self._filter = target
-
-    def filter_tables(self) -> dict[str, Any]:
-        """The sensor's and the filter's constant tables as flat arrays (built once), for a
-        compiled copy of `step`/`reset` (`cql_agents.fast`); robot ``k``'s rows padded to the
-        largest robot:
-
-        - ``blocks``, and ``block_ptr``/``block_reading``/``block_row``/``block_base`` (the
-          `FactoredFilter`'s block index as CSR: robot k, action a, previous reading r0
-          give entries ``block_ptr[i] .. block_ptr[i + 1] - 1`` for
-          ``i = block_base[k] + a * pose_counts[k] + r0``, new readings ascending, and their
-          block rows); stubs when the filter is joint;
-        - ``allowed[k, r, :allowed_count[k, r]]`` the poses a reading allows (ascending) and
-          ``likelihood[k, r, i]`` = ``O(r | allowed[k, r, i])``; ``near_terminal[k, r]``;
-          ``marginals[k]`` the factored prior;
-        - ``neighbours[k, q, :neighbour_count[k, q]]`` the readings noise picks from at pose q;
-        - ``terminal``, ``initial_states``/``initial_probs`` (the joint filter's prior), the pose
-          and action strides and counts, and the scalars ``depth``, ``factored``,
-          ``sensor_noise``, ``uniform_block``.
-        """
-        if self._filter_tables is not None:
-            return self._filter_tables
-        width = max(self._joint.counts)
-        out = self._joint.tables(width)
-        if self._factored is not None:
-            out.update(self._factored.tables(width))
-        else:
-            out.update(factored_stub_tables(self._joint.n, width, out["depth"]))
-        out.update(self._sensor.tables(width), factored=self.factored)
-        for value in out.values():
-            if isinstance(value, np.ndarray):
-                value.flags.writeable = False
-        self._filter_tables = out
-        return out
 
 
 def _check_belief_dtype(value: Any, output: str) -> np.dtype:

@@ -224,35 +224,6 @@ class JointFilter(BeliefFilter):
         self.reading = tuple(int(r) for r in state["readings"])
         self.most_likely = int(state["mls"])
 
-    def tables(self, width: int) -> dict[str, Any]:
-        """The sensor model as the filter assumes it (``allowed``, ``allowed_count``,
-        ``likelihood``, ``depth``), the model's ``terminal`` and initial support, and the pose and
-        action strides and counts (for `BeliefStateWrapper.filter_tables`)."""
-        allowed = [
-            [np.flatnonzero(lik[:, r]) for r in range(lik.shape[1])] for lik in self.likelihoods
-        ]
-        depth = max(len(a) for per in allowed for a in per)
-        out: dict[str, Any] = {
-            "allowed": np.zeros((self.n, width, depth), dtype=np.int64),
-            "allowed_count": np.zeros((self.n, width), dtype=np.int64),
-            "likelihood": np.zeros((self.n, width, depth)),
-        }
-        for k, (lik, per) in enumerate(zip(self.likelihoods, allowed, strict=True)):
-            for r, a in enumerate(per):
-                out["allowed"][k, r, : len(a)] = a
-                out["allowed_count"][k, r] = len(a)
-                out["likelihood"][k, r, : len(a)] = lik[a, r]
-        out["terminal"] = self.terminal.astype(np.uint8)
-        initial = np.asarray(self.model.initial, dtype=float)
-        out["initial_states"] = np.flatnonzero(initial).astype(np.int64)
-        out["initial_probs"] = initial[out["initial_states"]]
-        out["pose_strides"] = np.array(self.strides, dtype=np.int64)
-        out["pose_counts"] = np.array(self.counts, dtype=np.int64)
-        out["action_strides"] = np.array(self.action_strides, dtype=np.int64)
-        out["action_counts"] = np.array(self.model.action_counts, dtype=np.int64)
-        out["depth"] = depth
-        return out
-
     def _likelihood(self, states: np.ndarray, reading: Reading) -> np.ndarray:
         poses = np.unravel_index(states, self.counts)
         lik = self.likelihoods[0][poses[0], reading[0]]
@@ -382,6 +353,13 @@ class FactoredFilter(BeliefFilter):
         noise: the sensor noise the filter assumes.
         fallback: the `JointFilter` (of the same model and likelihoods) that takes over when the
             product form breaks.
+
+    Its constant tables, public for a compiled copy of `step` (`cql_agents.fast`):
+    ``blocks[i]`` (``depth + 1`` rows of ``depth``: a robot's prediction-correction block, its
+    last row the block's totals), ``block_index[k][a][r0]`` (robot k, action a, previous
+    reading r0: the new readings and their block rows, ``{r1: i}``), ``near_terminal[k][r]``
+    (whether reading r allows a pose of a terminal joint state) and ``marginals[k]`` (the
+    factored prior).
     """
 
     def __init__(
@@ -413,9 +391,9 @@ class FactoredFilter(BeliefFilter):
                 offsets.append(total)
                 total += len(t.blocks)
             blocks = np.concatenate(padded)
-        self._robots, self._blocks, self.depth = robots, blocks, depth
+        self._robots, self.blocks, self.depth = robots, blocks, depth
         self._allowed_lists = [t.allowed_list for t in robots]
-        self._index = [
+        self.block_index = [
             t.index
             if off == 0
             else [[{r: i + off for r, i in d.items()} for d in per] for per in t.index]
@@ -424,11 +402,11 @@ class FactoredFilter(BeliefFilter):
         terminal_poses = np.stack(
             np.unravel_index(np.flatnonzero(self.terminal), self.counts), axis=-1
         ).reshape(-1, self.n)
-        self._near_terminal = []
+        self.near_terminal = []
         for k, t in enumerate(robots):
             mine = np.zeros(self.counts[k], dtype=bool)
             mine[terminal_poses[:, k]] = True
-            self._near_terminal.append([bool(mine[a].any()) for a in t.allowed])
+            self.near_terminal.append([bool(mine[a].any()) for a in t.allowed])
         self._vals, self._sums = np.zeros((self.n, depth)), [1.0] * self.n
 
     def reset(self, reading: Reading, start: int | None) -> None:
@@ -457,13 +435,15 @@ class FactoredFilter(BeliefFilter):
         ``j = 0, 1, ...`` (`np.add.accumulate` is a sequential sum by definition; a matrix product
         would leave the order to BLAS), so that the compiled backend can repeat it bit for bit."""
         rows = []
-        for index, action, r0, r1 in zip(self._index, actions, self.reading, reading, strict=True):
+        for index, action, r0, r1 in zip(
+            self.block_index, actions, self.reading, reading, strict=True
+        ):
             row = index[action][r0].get(r1)
             if row is None:
                 break
             rows.append(row)
         else:
-            products = self._blocks.take(rows, axis=0) * self._vals[:, None, :]  # (N, D + 1, D)
+            products = self.blocks.take(rows, axis=0) * self._vals[:, None, :]  # (N, D + 1, D)
             post = np.add.accumulate(products, axis=2)[:, :, -1]  # (N, D + 1)
             depth = self.depth
             sums = post[:, depth].tolist()
@@ -506,33 +486,6 @@ class FactoredFilter(BeliefFilter):
         self.reading = tuple(int(r) for r in state["readings"])
         self.most_likely = int(state["mls"])
 
-    def tables(self, width: int) -> dict[str, Any]:
-        """``blocks`` and their index as CSR (``block_ptr``, ``block_reading``, ``block_row``,
-        ``block_base``), ``near_terminal`` and ``marginals``, rows padded to `width` poses (for
-        `BeliefStateWrapper.filter_tables`)."""
-        near_terminal = np.zeros((self.n, width), dtype=np.uint8)
-        marginals = np.zeros((self.n, width))
-        starts, rows, readings, base = [0], [], [], []
-        for k, index in enumerate(self._index):
-            base.append(len(starts) - 1)
-            near_terminal[k, : self.counts[k]] = self._near_terminal[k]
-            marginals[k, : self.counts[k]] = self.marginals[k]
-            for per_action in index:
-                for entries in per_action:
-                    for r1 in sorted(entries):
-                        readings.append(r1)
-                        rows.append(entries[r1])
-                    starts.append(len(rows))
-        return {
-            "blocks": np.ascontiguousarray(self._blocks, dtype=np.float64),
-            "block_ptr": np.array(starts, dtype=np.int64),
-            "block_reading": np.array(readings or [0], dtype=np.int64),
-            "block_row": np.array(rows or [0], dtype=np.int64),
-            "block_base": np.array(base, dtype=np.int64),
-            "near_terminal": near_terminal,
-            "marginals": marginals,
-        }
-
     def _restart(self, reading: Reading) -> tuple[np.ndarray, list[float]]:
         vals = np.zeros((self.n, self.depth))
         for k, (t, r) in enumerate(zip(self._robots, reading, strict=True)):
@@ -547,7 +500,7 @@ class FactoredFilter(BeliefFilter):
         if terminated is not None:
             check = terminated
             if not check:  # could the whole team be at its goals? (a cheap per-reading test)
-                for near, r in zip(self._near_terminal, reading, strict=True):
+                for near, r in zip(self.near_terminal, reading, strict=True):
                     if not near[r]:
                         break
                 else:
@@ -564,17 +517,3 @@ class FactoredFilter(BeliefFilter):
             mls += allowed[r][best] * stride
         self.most_likely = mls
         return self
-
-
-def factored_stub_tables(n: int, width: int, depth: int) -> dict[str, Any]:
-    """`FactoredFilter.tables`' keys, dtypes and ranks with placeholder values (no factored
-    filter)."""
-    return {
-        "blocks": np.zeros((1, depth + 1, depth)),
-        "block_ptr": np.zeros(1, dtype=np.int64),
-        "block_reading": np.zeros(1, dtype=np.int64),
-        "block_row": np.zeros(1, dtype=np.int64),
-        "block_base": np.zeros(n, dtype=np.int64),
-        "near_terminal": np.zeros((n, width), dtype=np.uint8),
-        "marginals": np.zeros((n, width)),
-    }

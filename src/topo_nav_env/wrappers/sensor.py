@@ -116,21 +116,3 @@ class Sensor:
         """Continue from a Generator state and its unread uniforms (the Generator object stays)."""
         self.rng.bit_generator.state = bit_generator
         self._uniforms, self._next = [float(u) for u in unread], 0
-
-    def tables(self, width: int) -> dict[str, Any]:
-        """``neighbours[k, q, :neighbour_count[k, q]]`` (rows padded to `width` poses), the scalars
-        ``sensor_noise`` and ``uniform_block`` (for `BeliefStateWrapper.filter_tables`)."""
-        n = len(self.readings)
-        degree = max(1, max(len(x) for per in self.readings for x in per))
-        neighbours = np.zeros((n, width, degree), dtype=np.int64)
-        count = np.zeros((n, width), dtype=np.int64)
-        for k, readings_at in enumerate(self.readings):
-            for q, near in enumerate(readings_at):
-                neighbours[k, q, : len(near)] = near
-                count[k, q] = len(near)
-        return {
-            "neighbours": neighbours,
-            "neighbour_count": count,
-            "sensor_noise": self.noise,
-            "uniform_block": UNIFORM_BLOCK,
-        }
