@@ -5,8 +5,9 @@ The conversion goes through the learners' public state: `tables()`/`load_tables(
 and `load` use) and `UniformStream.get_state()`/`set_state()`; the env's state is its Generator
 ``np_random``, the unread rest of its uniform buffer, the joint state and the step counter. A
 belief wrapper (`BeliefStateWrapper(world, output="mls")`) adds its constant tables
-(`cql_agents.fast.belief_tables.filter_tables`, see `belief_tables`) and its sensor and filter state (`get_sim_state()` /
-`set_sim_state()`, see `belief_state`): its Generator is read by the kernel in place. The
+(`cql_agents.fast.belief_tables.filter_tables`, see `belief_tables`) and its sensor and filter
+state (`get_sim_state()` / `set_sim_state()`, see `belief_state`): its Generator is read by the
+kernel in place. The
 team keeps the kernel's arrays between calls (``team.compiled``, a `CompiledTables`): learning
 in chunks grows them in place (rows and replay slots are allocated up front, lent page by page),
 `predict`, `act` and `observe` run the kernel's single decisions and updates on them
