@@ -11,7 +11,7 @@ Wrapper: random joint actions are drawn in advance as dicts of Python ints; each
 every configuration through the same actions (resetting when an episode ends), the
 configurations interleaved so background load hits them alike. Printed: the median steps/s over
 the repeats by wall clock (what the targets refer to) and by process CPU time (insensitive to
-other processes on the machine), with the load average, and the issue 4 targets.
+other processes on the machine), with the load average, and the targets.
 
 Compiled: ``learn(--compiled-steps)`` of the algorithm (library defaults) on the bare maze and on
 the belief-wrapped maze, one model each continuing across the repeats, the two interleaved;

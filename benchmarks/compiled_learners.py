@@ -5,7 +5,7 @@ run (median of `--repeats` calls continuing one model; the Python backend on few
 clock and by process CPU time (robust to a busy machine: the kernel is single-threaded), and the
 compile time of the kernel measured in fresh processes: first call with an empty numba cache
 (compiling) and with the cache filled (loading), and the fixed cost of one `learn` call (the
-learners' Python tables converted to arrays and back). Targets (issue 6): >= 1,000,000 steps/s and
+learners' Python tables converted to arrays and back). Targets: >= 1,000,000 steps/s and
 >= 50x the Python backend.
 
     python benchmarks/compiled_learners.py

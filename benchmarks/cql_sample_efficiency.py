@@ -11,7 +11,7 @@ otherwise); after each chunk the `predict` policy is evaluated with
 discounted return >= 98% of V*(start) from value iteration on the exact model. A run that is not
 coordinated within ``budget x target`` steps counts as not reached (shown as ">N").
 
-Targets (issue 3), in >= 95% of 20 seeds: grid 2x2 within 10^4 steps, grid 3x3 within 5*10^4.
+Targets, in >= 95% of 20 seeds: grid 2x2 within 10^4 steps, grid 3x3 within 5*10^4.
 """
 
 from __future__ import annotations

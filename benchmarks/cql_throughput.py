@@ -7,7 +7,7 @@ median over `repeats` runs (each on a fresh model, after a 2,000-step warm-up so
 histories are past their first fills). Reported: wall-clock steps/s (median and best of the
 repeats: on a shared machine the best is the least disturbed run), process-CPU steps/s (less
 sensitive to other load, but coarse on some virtualised hosts) and the median per-repeat ratio
-of per-step time to IndependentQ. Targets (issue 3): CQL >= 20,000 steps/s, and CQL's per-step time at most 2x that
+of per-step time to IndependentQ. Targets: CQL >= 20,000 steps/s, and CQL's per-step time at most 2x that
 of IndependentQ on the same loop.
 """
 

@@ -10,7 +10,7 @@ Run: ``python benchmarks/env_pickle_memory.py`` (about half a minute). Measured:
    and the pickled bytes (at start), after unpickling and stepping, and the peak (VmHWM); the
    total over the workers.
 
-Reference (issue 16): a maze env pickled to 119 MB, with the exact model inside; 4 copies in
+Reference (before envs pickled their arguments): a maze env pickled to 119 MB, with the exact model inside; 4 copies in
 subprocesses took +611 MB.
 """
 

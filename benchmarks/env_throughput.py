@@ -25,9 +25,9 @@ other processes hold the CPU). Measured:
    (joint states far beyond int64), timed with (1) and (7), each as many robot-steps as the
    4-robot warehouse's loop: steps/s and the cost per robot-step over the 4-robot warehouse's.
 
-Targets (issue 2): (1) >= 400,000 steps/s and >= 1.4x (3); (2) >= 350,000 steps/s;
-(5) >= 5,000,000 joint steps/s; (6) < 5 s in total. Issue 17: (7) >= 150,000 steps/s and
->= 0.35x (1); (8) < 1 s and < 200 MB. Issue 23: (9) >= 20,000 steps/s with 32 robots, and a
+Targets: (1) >= 400,000 steps/s and >= 1.4x (3); (2) >= 350,000 steps/s;
+(5) >= 5,000,000 joint steps/s; (6) < 5 s in total. Many robots: (7) >= 150,000 steps/s and
+>= 0.35x (1); (8) < 1 s and < 200 MB. Fleets: (9) >= 20,000 steps/s with 32 robots, and a
 robot-step of 32 robots at most 1.5x the cost of one of 4 robots.
 """
 

@@ -14,7 +14,7 @@ Only the value criterion is used on the maze: the Q*-optimal policy itself reach
 without collision with probability 0.906 (printed below), so the grids' "success >= 99%" is out of
 reach for a near-optimal policy there. The success probability of each policy is printed.
 
-Targets (issue 3): CQL within 1.5x the steps CentralQ needs (its median here) and within 5*10^6,
+Targets: CQL within 1.5x the steps CentralQ needs (its median here) and within 5*10^6,
 in >= 95% of 20 seeds, with the library's default hyperparameters; `--set` overrides single
 ones (e.g. `--set replay=0 --set tie_break=uniform` for the paper's online learning and
 uniform tie-breaking).

@@ -1,4 +1,4 @@
-"""CQL with 4 robots on warehouse_v0: success, throughput and memory against issue 17's targets.
+"""CQL with 4 robots on warehouse_v0: success, throughput and memory against their targets.
 
     python benchmarks/warehouse_four_robots.py [--seeds 10] [--steps 20000000] [--workers 2]
 

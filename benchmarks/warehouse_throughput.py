@@ -8,7 +8,7 @@ median of `Config.repeats` repeats by the wall clock (by the process's CPU time 
 its ratio to the grid's median of the same run (ratio: steps/s over the grid's). A world that cannot be built (the dense joint model
 does not fit in memory, or a model-size budget refuses it) is skipped with the reason.
 
-Target (issue 17): 4 robots on the default warehouse >= 150,000 steps/s and >= 0.35x the grid.
+Target: 4 robots on the default warehouse >= 150,000 steps/s and >= 0.35x the grid.
 """
 
 from __future__ import annotations

@@ -50,7 +50,6 @@ def _q_errors(model, q_star, optimal, min_visits):
     return np.abs(q - q_star)[chosen], chosen.sum()
 
 
-@pytest.mark.slow
 def test_cql_q_tables_approach_q_star_on_a_stochastic_game():
     """Grid 2x2 with moves that fail w.p. 0.1: the learned Q on well-visited optimal pairs
     approaches Q* (value iteration on the exact model).

@@ -1,4 +1,4 @@
-"""Numpy numbers are numbers (issue 15, item 13), and files that are not models say so (item 14).
+"""Numpy numbers are numbers, and files that are not models say so.
 
 Every hyperparameter takes what the Python number type it stands for takes: numpy scalars of any
 width and 0-d arrays, never a bool. Each is stored as a Python float or int, so a team made with

@@ -380,13 +380,11 @@ PPO_SHARED_BUDGET = 10_000
 DQN_CENTRAL_BUDGET = 20_000
 
 
-@pytest.mark.slow
 def test_ppo_shared_reaches_joint_goal_on_grid_2x2():
     policy = train_sb3(grid2, "PPO", "shared", total_timesteps=PPO_SHARED_BUDGET, seed=0)
     assert goal_rate(policy, grid2) >= 0.8
 
 
-@pytest.mark.slow
 def test_dqn_central_reaches_joint_goal_on_grid_2x2():
     policy = train_sb3(grid2, "DQN", "central", total_timesteps=DQN_CENTRAL_BUDGET, seed=0)
     assert goal_rate(policy, grid2) >= 0.8
@@ -416,3 +414,21 @@ def test_on_every_sees_the_policy_at_each_multiple_and_changes_nothing():
         train_sb3(grid2, "PPO", "shared", total_timesteps=100, every=50)
     with pytest.raises(ValueError, match="every must be a positive integer"):
         train_sb3(grid2, "PPO", "shared", total_timesteps=100, every=0, on_every=record)
+
+
+def test_trains_on_a_world_whose_exact_model_is_over_its_budget():
+    """The discount comes from the world itself (its `gamma`), not from building its joint
+    model: with 4 robots that model is refused (~400 GiB), and SB3 trained nowhere."""
+    from topo_nav_env import warehouse_v0
+
+    def fleet():
+        return warehouse_v0.parallel_env(num_robots=4, gamma=0.9)
+
+    assert fleet().unwrapped.model_within_budget() is None
+    policy = train_sb3(
+        fleet, algo="PPO", mode="shared", total_timesteps=64, seed=0, policy_kwargs=SMALL,
+        algo_kwargs={"n_steps": 32, "batch_size": 32},
+    )  # fmt: skip
+    assert policy.model.gamma == 0.9
+    obs, _ = fleet().reset(seed=0)
+    assert set(policy.predict(obs)) == {f"robot_{k}" for k in range(4)}

@@ -1,4 +1,4 @@
-"""Sparse tables: rows for the visited states only, numbered as first seen (issue 17)."""
+"""Sparse tables: rows for the visited states only, numbered as first seen."""
 
 import numpy as np
 import pytest

@@ -131,9 +131,7 @@ def test_central_q_coordinates_on_ties():
 
 
 # ---------------------------------------------------------------------- the grids
-@pytest.mark.parametrize(
-    ("size", "steps"), [(2, 10_000), pytest.param(3, 50_000, marks=pytest.mark.slow)]
-)
+@pytest.mark.parametrize(("size", "steps"), [(2, 10_000), (3, 50_000)])
 def test_cql_reaches_goal_without_collisions_on_grids(size, steps):
     """Within the issue's budget the `predict` policy reaches the goal without collision in
     >= 99% of 200 episodes at some evaluation (every 10% of the budget)."""

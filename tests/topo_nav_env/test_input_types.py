@@ -1,4 +1,4 @@
-"""Issue 15 items 12-14 on the env side: what the action space accepts is accepted, coercions
+"""The env side of input types: what the action space accepts is accepted, coercions
 that would change the meaning are errors, and messages say what happened."""
 
 import numpy as np
