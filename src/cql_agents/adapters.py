@@ -50,12 +50,12 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils import BaseParallelWrapper
 from pettingzoo.utils.conversions import aec_to_parallel, aec_to_parallel_wrapper
 
-from cql_agents.replay import check_count
+from topo_nav_env.checks import check_int
 
 MAX_DENSE_STATES = 10_000_000
 DEFAULT_MAX_STATES = 1_000_000  # hashed state keys a table may number (`max_states`)
 UNSEEN = -1  # the key of an observation never seen (lookups without numbering: `predict`)
-_ABSENT = object()  # marks an agent without an observation
+ABSENT = object()  # marks an agent without an observation
 # what the learners use of a ParallelEnv: an attribute, then methods
 PARALLEL_API = ("possible_agents", "reset", "step", "observation_space", "action_space")
 
@@ -279,7 +279,7 @@ class EnvAdapter:
         # None: DEFAULT_MAX_STATES, or every joint state of sparse tables keyed by a world's
         # joint pose (a finite set, see `sparse_keys`)
         self._max_states_given = max_states is not None
-        self.max_states = check_count(
+        self.max_states = check_int(
             "max_states", DEFAULT_MAX_STATES if max_states is None else max_states, 1
         )
         self.env = as_parallel(env)
@@ -538,8 +538,8 @@ class EnvAdapter:
             out: list[int | None] = []
             last_obs = last_fn = last = None
             for agent, fn in zip(self.agents, self._keys, strict=True):
-                obs = observations.get(agent, _ABSENT)
-                if obs is _ABSENT:
+                obs = observations.get(agent, ABSENT)
+                if obs is ABSENT:
                     out.append(None)
                     continue
                 obs = _observation_part(obs)

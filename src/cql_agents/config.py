@@ -12,8 +12,8 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from cql_agents.adapters import DEFAULT_MAX_STATES, STATE_KEYS
-from cql_agents.replay import check_count
-from cql_agents.schedules import Epsilon, PowerDecay, StepSize, as_integer, as_real, finite
+from cql_agents.schedules import Epsilon, PowerDecay, StepSize
+from topo_nav_env.checks import as_integer, as_real, check_int, check_real
 
 TIE_BREAKS = ("value", "uniform")
 # how a field's numbers become Python ones, by its annotation (`TabularConfig._as_python`)
@@ -48,19 +48,19 @@ class TabularConfig:
         gamma = self.gamma
         if not isinstance(gamma, float) or not 0 < gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
-        finite("q_init", self.q_init)
-        if finite("explore_start", self.explore_start) > 1:
+        check_real("q_init", self.q_init)
+        if check_real("explore_start", self.explore_start) > 1:
             raise ValueError(
                 f"explore_start is a probability, must be <= 1, got {self.explore_start}"
             )
-        if finite("temperature_start", self.temperature_start) <= 0:
+        if check_real("temperature_start", self.temperature_start) <= 0:
             raise ValueError(
                 "temperature_start must be > 0 (a Boltzmann temperature), got "
                 f"{self.temperature_start!r}"
             )
-        check_count("replay", self.replay, 0)
-        check_count("buffer_size", self.buffer_size, 1)
-        check_count("max_states", self.max_states, 1)
+        check_int("replay", self.replay, 0)
+        check_int("buffer_size", self.buffer_size, 1)
+        check_int("max_states", self.max_states, 1)
         if self.tables not in TABLES:
             raise ValueError(f"tables must be one of {TABLES}, got {self.tables!r}")
         if self.state_key not in STATE_KEYS:
@@ -150,7 +150,7 @@ class HystereticConfig(TabularConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not 0 <= finite("beta", self.beta) <= 1:
+        if not 0 <= check_real("beta", self.beta) <= 1:
             raise ValueError(f"beta must be in [0, 1], got {self.beta!r}")
 
     def learner_kwargs(self) -> dict[str, Any]:

@@ -12,7 +12,7 @@ sequence of the buffer's replay counter ``d``:
 transitions therefore replay the same ones, so their Q tables stay equal without communication,
 and the compiled backend can repeat the order exactly.
 
-The checks of saved tables (`check_count`, `check_values`, `check_spec`: a leaf module, so every
+The checks of saved tables (`check_values`, `check_spec`: a leaf module, so every
 owner of tables can import them) live here too.
 """
 
@@ -20,19 +20,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from cql_agents.schedules import as_integer
+from topo_nav_env.checks import check_int
 
 WEYL = 2654435769  # round(2^32 / golden ratio)
 MASK = (1 << 32) - 1
 MAX_COUNT = 2**62  # the largest count or counter a loaded table may hold (no int64 overflow)
-
-
-def check_count(name: str, value: int, low: int) -> int:
-    """`value` as a Python int >= `low` (any integer `as_integer` takes), or a ValueError."""
-    count = as_integer(value)
-    if count is None or count < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return count
 
 
 def check_values(name: str, array: np.ndarray, low: int | None = None, high: int | None = None):
@@ -79,7 +71,7 @@ class ReplayBuffer:
     """The last `capacity` transitions of one robot (one list per field) and its replay order."""
 
     def __init__(self, capacity: int) -> None:
-        self.capacity = check_count("buffer_size", capacity, 1)
+        self.capacity = check_int("buffer_size", capacity, 1)
         self.s: list[int] = []
         self.joint: list[int] = []
         self.reward: list[float] = []

@@ -18,52 +18,15 @@ checked and stored as a Python float, so both backends compute in float64 from t
 
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
-
-def as_real(value: Any) -> float | None:
-    """`value` as a Python float when it is a real number (Python's or numpy's of any width, a
-    0-d integer or float array; never a bool), else None. An integer too large for a float is
-    an infinity (so a finiteness check refuses it)."""
-    if isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "iuf":
-        value = value[()]
-    real = isinstance(value, numbers.Real) and not isinstance(value, bool)
-    if not real:
-        return None
-    try:
-        return float(value)
-    except OverflowError:  # an integer beyond a float's range
-        return math.inf if value > 0 else -math.inf
-
-
-def as_integer(value: Any) -> int | None:
-    """`value` as a Python int when it is an integer (Python's, numpy's of any width, a 0-d
-    integer array; never a bool), else None."""
-    if isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "iu":
-        value = value[()]
-    if not isinstance(value, numbers.Integral) or isinstance(value, bool):
-        return None
-    return int(value)
-
-
-def finite(name: str, value: Any) -> float:
-    """`value` as a float (`as_real`), or a ValueError naming `name` when it is not a finite
-    number (NaN passes every comparison: ``explore_start=nan`` would silently turn exploration
-    off)."""
-    number = as_real(value)
-    if number is None or not math.isfinite(number):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    return number
+from topo_nav_env.checks import check_real
 
 
 def _positive(name: str, value: Any, allow_zero: bool = False) -> float:
     """`value` as a finite float > 0 (>= 0 with `allow_zero`), or a ValueError naming `name`."""
-    number = finite(name, value)
+    number = check_real(name, value)
     if number < 0 or (number == 0 and not allow_zero):
         bound = ">= 0" if allow_zero else "> 0"
         raise ValueError(f"{name} must be {bound}, got {value!r}")

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from cql_agents.adapters import UNSEEN, EnvAdapter, as_parallel
+from cql_agents.adapters import ABSENT, UNSEEN, EnvAdapter, as_parallel
 from cql_agents.config import (
     CQLConfig,
     DistributedQConfig,
@@ -69,13 +69,12 @@ from cql_agents.model_file import (
     write_model,
 )
 from cql_agents.progress import ProgressLine
-from cql_agents.replay import check_count, check_values
-from cql_agents.schedules import as_integer
+from cql_agents.replay import check_values
 from cql_agents.streams import UniformStream
 from cql_agents.table_budget import TableBudget, default_table_budget, gib
+from topo_nav_env.checks import as_integer, check_int
 
 BACKENDS = ("python", "numba")
-_ABSENT = object()  # marks an agent without an observation
 
 
 @dataclass
@@ -187,7 +186,7 @@ class TabularTeam:
         max_bytes = (
             default_table_budget()
             if max_table_bytes is None
-            else check_count("max_table_bytes", max_table_bytes, 1)
+            else check_int("max_table_bytes", max_table_bytes, 1)
         )
         self.adapter = EnvAdapter(env, state_fn, state_key, max_states)
         self.env = self.adapter.env
@@ -364,7 +363,7 @@ class TabularTeam:
 
     @max_table_bytes.setter
     def max_table_bytes(self, value: int) -> None:
-        self.budget.max_bytes = check_count("max_table_bytes", value, 1)
+        self.budget.max_bytes = check_int("max_table_bytes", value, 1)
 
     def _distinct(self) -> list[TabularLearner]:
         """The learners whose tables are their own (the first alone while they share one)."""
@@ -436,8 +435,8 @@ class TabularTeam:
         for agent, learner, start, key in zip(
             self.adapter.agents, self.learners, starts, keys, strict=True
         ):
-            obs = observations.get(agent, _ABSENT)
-            if obs is _ABSENT or key is None:  # (a key is None only for an absent agent)
+            obs = observations.get(agent, ABSENT)
+            if obs is ABSENT or key is None:  # (a key is None only for an absent agent)
                 continue
             allowed = self._allowed(agent, observations, infos)
             if key == UNSEEN:
@@ -730,8 +729,8 @@ class TabularTeam:
 
         `callback(row)` is called with every logged row; returning False stops training.
         """
-        total_timesteps = check_count("total_timesteps", total_timesteps, 1)
-        log_interval = check_count("log_interval", log_interval, 1)
+        total_timesteps = check_int("total_timesteps", total_timesteps, 1)
+        log_interval = check_int("log_interval", log_interval, 1)
         model = self.adapter.model
         # checked once (before the optimal-action mask, whose value iteration would not
         # converge): the compiled kernel reads rewards from the model's table, not from `step`
@@ -962,7 +961,7 @@ class TabularTeam:
         budget = (
             default_table_budget()
             if overrides.get("max_table_bytes") is None
-            else check_count("max_table_bytes", overrides["max_table_bytes"], 1)
+            else check_int("max_table_bytes", overrides["max_table_bytes"], 1)
         )
         with read_model(path, budget) as (file, meta):
             if meta["class"] != cls.__name__:

@@ -24,6 +24,7 @@ from topo_nav.results import compare_table, group_runs
 from topo_nav.run_files import atomic_write
 from topo_nav.spec import RunSpec
 from topo_nav.sweep import Progress, execute
+from topo_nav_env.checks import check_int
 
 # default step budgets per run (override with --steps)
 PAPER = {"grid-2x2": 20_000, "grid-3x3": 100_000, "maze-belief": 5_000_000}
@@ -82,8 +83,7 @@ def specs_for(
     `robots` (None: its default team)."""
     if experiment not in EXPERIMENTS:
         raise registry.UnknownName(f"unknown experiment {experiment!r}; choose from {EXPERIMENTS}")
-    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
-        raise ValueError(f"seeds must be a positive integer, got {seeds!r}")
+    seeds = check_int("seeds", seeds)
     if experiment == "paper":
         worlds = _worlds(PAPER, env, {})
     else:

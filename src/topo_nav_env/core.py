@@ -50,6 +50,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
+from topo_nav_env.checks import check_int
 from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.model import (
     CDF_SNAP,
@@ -444,13 +445,6 @@ class TeamDynamics:
 _DYNAMICS: weakref.WeakValueDictionary[tuple, TeamDynamics] = weakref.WeakValueDictionary()
 
 
-def check_positive_int(name: str, value: Any) -> int:
-    """`value` as an int when it is an integer >= 1, else a ValueError naming `name`."""
-    if type(value) not in _INT_TYPES or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
 class TeamNavEnv(ParallelEnv):
     """N robots on a topological map, common reward, full observability of the joint pose.
 
@@ -506,7 +500,7 @@ class TeamNavEnv(ParallelEnv):
             )
         if obs_type not in OBS_TYPES:
             raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
-        self.max_cycles = check_positive_int("max_cycles", max_cycles)
+        self.max_cycles = check_int("max_cycles", max_cycles)
         self.gamma = check_gamma(gamma)
         if model_budget_bytes is not None:
             check_budget_bytes(model_budget_bytes)

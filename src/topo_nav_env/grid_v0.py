@@ -43,7 +43,8 @@ from __future__ import annotations
 
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from topo_nav_env.core import TeamNavEnv, World, check_positive_int
+from topo_nav_env.checks import check_int
+from topo_nav_env.core import TeamNavEnv, World
 from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.motion import compass
 from topo_nav_env.topo_v0 import check_num_robots
@@ -52,7 +53,7 @@ Cell = tuple[int, int]
 
 
 def _checked_size(size: int) -> int:
-    n = check_positive_int("size", size)
+    n = check_int("size", size)
     if n < 2:
         raise ValueError(f"size must be at least 2 (the robots need distinct corners), got {size}")
     return n

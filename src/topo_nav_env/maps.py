@@ -28,6 +28,8 @@ from collections.abc import Hashable, Iterable, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from topo_nav_env.checks import check_int
+
 COMPASS = ("N", "S", "E", "W")
 _COMPASS_STEP = {"N": (-1, 0), "S": (1, 0), "E": (0, 1), "W": (0, -1)}
 _START_LETTERS = string.ascii_uppercase
@@ -54,9 +56,9 @@ class MapLimits:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            value = getattr(self, f.name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"MapLimits.{f.name} must be a positive integer, got {value!r}")
+            object.__setattr__(
+                self, f.name, check_int(f"MapLimits.{f.name}", getattr(self, f.name))
+            )
 
     def exceeded(self, name: str, what: str) -> ValueError:
         """The error of a map that has `what` (e.g. ``"2,000 nodes"``), over cap `name`."""
@@ -145,9 +147,7 @@ class TopologicalMap:
         """A full ``rows x cols`` grid (square when `cols` is omitted), of at most
         ``limits.max_nodes`` nodes."""
         cols = rows if cols is None else cols
-        for name, value in (("rows", rows), ("cols", cols)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"grid {name} must be a positive integer, got {value!r}")
+        rows, cols = check_int("grid rows", rows), check_int("grid cols", cols)
         if rows * cols > limits.max_nodes:
             raise limits.exceeded("max_nodes", f"{rows * cols:,} nodes")
         text = "\n".join("." * cols for _ in range(rows))

@@ -33,6 +33,7 @@ from itertools import combinations
 
 import numpy as np
 
+from topo_nav_env.checks import check_real
 from topo_nav_env.motion import MotionModel
 
 DEFAULT_BUDGET_FRACTION = 0.5  # of `available_memory()`: the default budget of one model build
@@ -48,18 +49,9 @@ class ModelTooLargeError(MemoryError):
     """The exact joint model would need more memory than its budget allows."""
 
 
-def check_finite(name: str, value) -> float:
-    """`value` as a float when it is a finite real number, else a ValueError naming `name`."""
-    if not isinstance(value, numbers.Real) or isinstance(value, bool | np.bool_):
-        raise ValueError(f"{name} must be a real number, got {value!r}")
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return float(value)
-
-
 def check_gamma(value) -> float:
     """`value` as a float when it is a discount in (0, 1], else a ValueError."""
-    gamma = check_finite("gamma", value)
+    gamma = check_real("gamma", value)
     if not 0 < gamma <= 1:
         raise ValueError(f"gamma must be in (0, 1], got {value!r}")
     return gamma
@@ -383,9 +375,9 @@ def build_team_model(
             f"{len(motions)} robots need one start pose and one goal node each, "
             f"got {len(start_poses)} start poses and {len(goal_nodes)} goal nodes"
         )
-    goal_reward = check_finite("goal_reward", goal_reward)
-    collision_reward = check_finite("collision_reward", collision_reward)
-    step_reward = check_finite("step_reward", step_reward)
+    goal_reward = check_real("goal_reward", goal_reward)
+    collision_reward = check_real("collision_reward", collision_reward)
+    step_reward = check_real("step_reward", step_reward)
     gamma = check_gamma(gamma)
     counts = joint_counts(motions)
     check_budget(counts.model_bytes(swap_collision), budget_bytes, counts.describe())

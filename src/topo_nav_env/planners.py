@@ -79,6 +79,7 @@ from typing import Any, Protocol
 import numpy as np
 from pettingzoo import ParallelEnv
 
+from topo_nav_env.checks import check_int
 from topo_nav_env.prioritized import PrioritizedPlanner
 from topo_nav_env.solve import optimal_q
 from topo_nav_env.wrappers.belief import BeliefStateWrapper
@@ -230,12 +231,6 @@ def paired_difference(a: MonteCarloEvaluation, b: MonteCarloEvaluation) -> tuple
     return float(diff.mean()), standard_error(diff)
 
 
-def _check_int(name: str, value: Any, minimum: int) -> int:
-    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _check_positive(name: str, value: Any, maximum: float = math.inf) -> float:
     if (
         not isinstance(value, numbers.Real)
@@ -285,8 +280,8 @@ def evaluate_monte_carlo(
     bound = getattr(policy, "wrapper", None)
     if isinstance(bound, BeliefStateWrapper) and not _wraps(env, bound):
         raise ValueError("policy is bound to a BeliefStateWrapper that is not env or inside it")
-    episodes = _check_int("episodes", episodes, 1)
-    seed = _check_int("seed", seed, 0)
+    episodes = check_int("episodes", episodes, 1)
+    seed = check_int("seed", seed, 0)
     if gamma is None:  # a world's own discount, its model's (read without building the model)
         gamma = getattr(env.unwrapped, "gamma", None)
         if gamma is None:
@@ -294,7 +289,7 @@ def evaluate_monte_carlo(
     gamma = _check_positive("gamma", gamma, 1.0)
     if target_se is not None:
         target_se = _check_positive("target_se", target_se)
-        max_episodes = _check_int("max_episodes", max_episodes, episodes)
+        max_episodes = check_int("max_episodes", max_episodes, episodes)
 
     returns: list[float] = []
     lengths: list[int] = []

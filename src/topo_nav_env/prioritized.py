@@ -56,7 +56,8 @@ from typing import Any
 
 import numpy as np
 
-from topo_nav_env.core import TeamNavEnv, check_positive_int, pose_coordinates
+from topo_nav_env.checks import check_int
+from topo_nav_env.core import TeamNavEnv, pose_coordinates
 from topo_nav_env.motion import MotionModel
 
 __all__ = ["PrioritizedPlanner", "motion_graph", "pose_distances"]
@@ -118,7 +119,7 @@ class PrioritizedPlanner:
         base = getattr(env, "unwrapped", env)
         if not isinstance(base, TeamNavEnv):
             raise TypeError(f"env must be a topo_nav world (TeamNavEnv), got {type(base).__name__}")
-        self.window = check_positive_int("window", window)
+        self.window = check_int("window", window)
         agents = list(base.possible_agents)
         order = agents if priority is None else list(priority)
         if sorted(order) != sorted(agents):

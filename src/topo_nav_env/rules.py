@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topo_nav_env.model import check_finite
+from topo_nav_env.checks import check_real
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,7 @@ class TeamRules:
 
     def __post_init__(self) -> None:
         for name in ("goal_reward", "collision_reward", "step_reward"):
-            object.__setattr__(self, name, check_finite(name, getattr(self, name)))
+            object.__setattr__(self, name, check_real(name, getattr(self, name)))
         if not isinstance(self.swap_collision, bool | np.bool_):
             raise ValueError(f"swap_collision must be True or False, got {self.swap_collision!r}")
         object.__setattr__(self, "swap_collision", bool(self.swap_collision))

@@ -44,7 +44,8 @@ from collections.abc import Hashable, Mapping, Sequence
 
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from topo_nav_env.core import TeamNavEnv, World, check_positive_int
+from topo_nav_env.checks import check_int
+from topo_nav_env.core import TeamNavEnv, World
 from topo_nav_env.maps import DEFAULT_LIMITS, MapLimits, TopologicalMap
 from topo_nav_env.maze_v0 import lettered_goals, start_poses
 from topo_nav_env.motion import MOTIONS
@@ -57,7 +58,7 @@ RING_MAX_ROBOTS = 4
 def check_num_robots(value, limit: int = MAX_ROBOTS, why: str = "") -> int:
     """`value` as an int from 2 to `limit` (`why`: the world's reason) and to `MAX_ROBOTS`, else a
     ValueError naming num_robots and the bound."""
-    count = check_positive_int("num_robots", value)
+    count = check_int("num_robots", value)
     most, why = (limit, why) if limit < MAX_ROBOTS else (MAX_ROBOTS, "the largest team supported")
     if not 2 <= count <= most:
         raise ValueError(f"num_robots must be between 2 and {most} ({why}), got {value!r}")

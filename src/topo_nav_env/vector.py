@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from gymnasium.utils import seeding
 
+from topo_nav_env.checks import check_int
 from topo_nav_env.model import TabularModel
 
 
@@ -20,10 +21,9 @@ class VectorTeamEnv:
     def __init__(
         self, model: TabularModel, num_envs: int, max_cycles: int = 200, seed: int | None = None
     ) -> None:
-        for name, value in (("num_envs", num_envs), ("max_cycles", max_cycles)):
-            if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        self.model, self.num_envs, self.max_cycles = model, int(num_envs), int(max_cycles)
+        self.model = model
+        self.num_envs = check_int("num_envs", num_envs)
+        self.max_cycles = check_int("max_cycles", max_cycles)
         a, o = model.num_joint_actions, model.num_outcomes
         self._cdf = model.next_cdf.reshape(-1, o)
         self._next = model.next_states.reshape(-1).astype(np.int64)

@@ -68,7 +68,8 @@ from __future__ import annotations
 
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from topo_nav_env.core import TeamNavEnv, World, check_positive_int
+from topo_nav_env.checks import check_int
+from topo_nav_env.core import TeamNavEnv, World
 from topo_nav_env.maps import TopologicalMap
 from topo_nav_env.motion import compass
 from topo_nav_env.topo_v0 import check_num_robots
@@ -77,13 +78,13 @@ Cell = tuple[int, int]
 
 
 def _checked_shape(aisles: int, aisle_length: int) -> tuple[int, int]:
-    aisles = check_positive_int("aisles", aisles)
+    aisles = check_int("aisles", aisles)
     if aisles < 2:
         raise ValueError(
             "aisles must be at least 2 (robots pass each other in the cross aisle between two "
             f"aisles), got {aisles}"
         )
-    return aisles, check_positive_int("aisle_length", aisle_length)
+    return aisles, check_int("aisle_length", aisle_length)
 
 
 def layout(aisles: int = 4, aisle_length: int = 3) -> str:

@@ -143,7 +143,7 @@ def test_bad_render_mode(module, bad):
 
 @pytest.mark.parametrize("bad", [0, -1, 2.5, True])
 def test_bad_max_cycles(bad):
-    with pytest.raises(ValueError, match=f"max_cycles must be a positive integer, got {bad!r}"):
+    with pytest.raises(ValueError, match=f"max_cycles must be an integer >= 1, got {bad!r}"):
         grid_v0.parallel_env(max_cycles=bad)
 
 
@@ -157,16 +157,16 @@ def test_bad_gamma(bad):
 @pytest.mark.parametrize("name", ["goal_reward", "collision_reward", "gamma"])
 def test_non_finite_arguments_are_refused_by_name(name, bad):
     # collision_reward=inf made NaN rewards (inf - inf on a collision at the goal)
-    with pytest.raises(ValueError, match=f"{name} must be finite, got"):
+    with pytest.raises(ValueError, match=f"{name} must be a finite number, got"):
         grid_v0.parallel_env(**{name: bad})
-    with pytest.raises(ValueError, match=f"{name} must be finite, got"):
+    with pytest.raises(ValueError, match=f"{name} must be a finite number, got"):
         build_team_model(grid_v0.raw_env().model.motions, (6, 8), (2, 0), **{name: bad})
 
 
 @pytest.mark.parametrize("bad", ["1", None, True, [1.0]])
 def test_non_numeric_rewards(bad):
     with pytest.raises(
-        ValueError, match=f"collision_reward must be a real number, got {re.escape(repr(bad))}"
+        ValueError, match=f"collision_reward must be a finite number, got {re.escape(repr(bad))}"
     ):
         grid_v0.parallel_env(collision_reward=bad)
 

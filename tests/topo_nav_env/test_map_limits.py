@@ -80,7 +80,7 @@ def test_the_topo_world_builds_its_map_within_map_limits():
 @pytest.mark.parametrize("name", ["max_bytes", "max_nodes", "max_line_length", "max_moves"])
 @pytest.mark.parametrize("value", [0, -1, True, 2.5, None])
 def test_map_limits_are_positive_integers(name, value):
-    with pytest.raises(ValueError, match=f"MapLimits.{name} must be a positive integer"):
+    with pytest.raises(ValueError, match=f"MapLimits.{name} must be an integer >= 1"):
         MapLimits(**{name: value})
 
 

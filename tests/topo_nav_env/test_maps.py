@@ -111,7 +111,7 @@ def test_key_identifies_equal_maps():
 
 @pytest.mark.parametrize("bad", [0, -1, 2.0, True, "3"])
 def test_grid_rejects_bad_sizes(bad):
-    with pytest.raises(ValueError, match="grid rows must be a positive integer"):
+    with pytest.raises(ValueError, match="grid rows must be an integer >= 1"):
         TopologicalMap.grid(bad)
 
 

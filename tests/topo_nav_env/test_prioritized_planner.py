@@ -130,7 +130,7 @@ def test_observations_outside_the_space_are_refused_naming_the_agent():
 
 def test_constructor_arguments_are_checked_naming_them():
     env = warehouse_v0.parallel_env()
-    with pytest.raises(ValueError, match="window must be a positive integer"):
+    with pytest.raises(ValueError, match="window must be an integer >= 1"):
         PrioritizedPlanner(env, window=0)
     with pytest.raises(ValueError, match="priority must list each of"):
         PrioritizedPlanner(env, priority=["robot_0", "robot_0"])

@@ -31,9 +31,9 @@ def test_code_rewards_add_goal_collision_and_step_in_order():
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [
-        ("goal_reward", math.nan, "goal_reward must be finite"),
-        ("collision_reward", "bad", "collision_reward must be a real number"),
-        ("step_reward", math.inf, "step_reward must be finite"),
+        ("goal_reward", math.nan, "goal_reward must be a finite number"),
+        ("collision_reward", "bad", "collision_reward must be a finite number"),
+        ("step_reward", math.inf, "step_reward must be a finite number"),
         ("swap_collision", "yes", "swap_collision must be True or False"),
     ],
 )

@@ -177,9 +177,9 @@ def test_bad_actions_raise(grid_model):
 
 @pytest.mark.parametrize("bad", [0, -3, 2.5, True, "8"])
 def test_bad_sizes_raise(grid_model, bad):
-    with pytest.raises(ValueError, match="num_envs must be a positive integer"):
+    with pytest.raises(ValueError, match="num_envs must be an integer >= 1"):
         VectorTeamEnv(grid_model, bad)
-    with pytest.raises(ValueError, match="max_cycles must be a positive integer"):
+    with pytest.raises(ValueError, match="max_cycles must be an integer >= 1"):
         VectorTeamEnv(grid_model, 4, max_cycles=bad)
 
 

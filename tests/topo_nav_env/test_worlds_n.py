@@ -140,10 +140,10 @@ def test_warehouse_every_robot_must_pass_another_head_on_in_an_aisle(num_robots,
         ),
         (lambda: grid_v0.parallel_env(size=65, num_robots=65), "between 2 and 64 .*got 65"),
         (lambda: grid_v0.parallel_env(num_robots=1), "num_robots must be between 2 and 3 .*got 1"),
-        (lambda: grid_v0.parallel_env(num_robots=None), "num_robots must be a positive integer"),
+        (lambda: grid_v0.parallel_env(num_robots=None), "num_robots must be an integer >= 1"),
         (lambda: topo_v0.parallel_env(num_robots=5), r"between 2 and 4 \(one robot in two places"),
         (lambda: topo_v0.parallel_env(world_map="A.b\nB.a", num_robots=65), "between 2 and 64"),
-        (lambda: warehouse_v0.parallel_env(num_robots=0), "num_robots must be a positive integer"),
+        (lambda: warehouse_v0.parallel_env(num_robots=0), "num_robots must be an integer >= 1"),
     ],
 )
 def test_num_robots_errors_name_the_parameter(make, match):

@@ -42,6 +42,7 @@ from topo_nav.runs import RunFn, finished_summary, run_one
 from topo_nav.spec import RunSpec
 from topo_nav.summary import RunSummary
 from topo_nav.sweep import local, ray
+from topo_nav_env.checks import check_int
 
 BACKENDS = {"local": local, "ray": ray}
 SWEEP_LOCK = ".sweep.lock"
@@ -84,10 +85,8 @@ def execute(
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {tuple(BACKENDS)}, got {backend!r}")
-    if workers is not None and (
-        isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
-    ):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if workers is not None:
+        workers = check_int("workers", workers)
     unknown = sorted(set(backend_options) - set(BACKEND_OPTIONS[backend]))
     if unknown:
         raise ValueError(f"unknown {backend} backend options {unknown}")
