@@ -527,18 +527,16 @@ class TabularTeam:
         cannot take as it is: an agent without its next observation, or robots sharing one
         table (CQL, JointActionQ) told different rewards or terminations."""
         agents = self.adapter.agents
-        if any(agent not in next_observations for agent in agents):
+        if any(agent not in next_observations or agent not in rewards for agent in agents):
             return False
+        reward_list = [rewards[agent] for agent in agents]
         ended = [bool(terminations.get(agent)) for agent in agents]
-        reward_list = [rewards.get(agent, 0.0) for agent in agents]
         compiled = self.compiled
         assert compiled is not None  # (the caller checked)
-        if compiled.arrays.distinct == 1:
-            if not (team_reward and len(set(ended)) == 1):
+        if compiled.arrays.distinct == 1:  # one update of the robots' one table
+            if not team_reward or len(set(ended)) > 1:
                 return False
-            reward_list, ended = reward_list[:1], [any(ended)]
-        if not all(agent in rewards for agent in agents):
-            return False
+            reward_list, ended = reward_list[:1], ended[:1]
         keys = self.training.pending_keys
         state = keys[0] if keys is not None else self.adapter.pose_key(observations)
         self.compiled = compiled = compiled.reserve(self)

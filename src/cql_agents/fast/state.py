@@ -652,7 +652,7 @@ class CompiledTables:
             with _gc_paused():
                 first = robots[0].tables()  # (one table while the robots share one)
                 shared = team.tables_shared()
-                tables = [first if shared else r.tables() for r in robots]
+                tables = [first if shared or k == 0 else r.tables() for k, r in enumerate(robots)]
         held = len(tables[0]["q"])
         largest = max(int(t[key].max(initial=0)) for t in tables for key in ("n_sa", "n_s"))
         # CQL's and JointActionQ's robots update one joint-action row identically (one reward,
